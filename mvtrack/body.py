@@ -193,13 +193,13 @@ def _tapered_cylinder_mesh(a, b, r0, r1, scale=(1.0, 1.0), sections=PRIMITIVE_SE
     # profile in (radius, z) along the local z axis from 0 to L
     prof = []
     if caps == "round":
-        for k in range(6, 0, -1):
+        for k in range(5, 0, -1):
             t = k / 6 * np.pi / 2
             prof.append((r0 * np.cos(t), -r0 * np.sin(t) * 0.8))
     prof.append((r0, 0.0))
     prof.append((r1, L))
     if caps == "round":
-        for k in range(1, 7):
+        for k in range(1, 6):
             t = k / 6 * np.pi / 2
             prof.append((r1 * np.cos(t), L + r1 * np.sin(t) * 0.8))
     prof = np.array(prof)
@@ -209,7 +209,8 @@ def _tapered_cylinder_mesh(a, b, r0, r1, scale=(1.0, 1.0), sections=PRIMITIVE_SE
     rings = []
     for r, z in prof:
         rings.append(np.stack([r * np.cos(ang) * scale[0], r * np.sin(ang) * scale[1], np.full(n, z)], 1))
-    verts = np.concatenate(rings + [np.array([[0, 0, prof[0, 1]], [0, 0, prof[-1, 1]]])])
+    pole = 0.8 * np.array([r0, r1]) if caps == "round" else np.zeros(2)
+    verts = np.concatenate(rings + [np.array([[0, 0, -pole[0]], [0, 0, L + pole[1]]])])
     faces = []
     nr = len(prof)
     for i in range(nr - 1):

@@ -43,7 +43,8 @@ def log_so3(R: np.ndarray) -> np.ndarray:
         return 0.5 * v
     if np.pi - th < 1e-4:
         # near pi: axis from the symmetric part
-        B = 0.5 * (R + np.eye(3))
+        S = 0.5 * (R + R.T)  # = c I + (1 - c) a a^T
+        B = (S - c * np.eye(3)) / (1.0 - c)
         axis = np.sqrt(np.clip(np.diag(B), 0.0, None))
         i = int(np.argmax(axis))
         axis = B[i] / max(axis[i], 1e-12)
