@@ -1,0 +1,500 @@
+"""Streaming video I/O for a rig (OpenCV): quad-split videos and one video per camera.
+
+Reading (:func:`open_video`) yields, per frame, one view ``(H, W, 3)`` uint8
+BGR per camera **in rig camera order** (``rig.cameras``), whatever the tile
+order of a quad video. Only one frame per file is held in memory at a time.
+
+- ``layout.kind: quad``: one video; a frame of ``W x H`` holds 2x2 tiles of
+  ``W/2 x H/2`` in ``rig.layout.tiles`` order (top-left, top-right,
+  bottom-left, bottom-right; ``None`` is an unused tile). Tile pixels are the
+  camera's pixels (intrinsics in tile pixels).
+- ``layout.kind: separate``: one video per camera, in rig camera order.
+
+A frame whose size does not match the rig, an odd quad size, a file that
+cannot be opened, an empty video and a video that ends before the frame count
+its header declares (or before another camera's video) are
+:class:`~mvtrack.errors.VideoError` s naming the file and the last readable
+frame; nothing is resized or padded.
+
+Writing (:class:`VideoSink`) composes quad frames (or writes one file per
+camera) into temporary files beside the targets, renamed on
+:meth:`VideoSink.close` and removed on error. The default codec is lossless
+FFV1 (use an ``.avi`` or ``.mkv`` name).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from .errors import VideoError
+from .fileio import atomic_tmp_path, commit_tmp
+
+log = logging.getLogger(__name__)
+
+# FFmpeg's own decoder chatter ("Slice pointer chain broken") would go to
+# stderr for every damaged frame; mvtrack reports damage as a VideoError
+# instead. AV_LOG_FATAL (8); a user can still override it in the environment.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "8")
+
+#: Codec names accepted by :class:`VideoSink` -> FourCC. Any other 4-character
+#: string is passed to OpenCV as a FourCC as is.
+CODECS = {
+    "ffv1": "FFV1",   # lossless (FFmpeg FFV1), .avi / .mkv
+    "hfyu": "HFYU",   # lossless (HuffYUV), .avi
+    "mpng": "MPNG",   # lossless (PNG per frame), .avi
+    "mjpg": "MJPG",   # lossy, intra only, .avi
+    "mp4v": "mp4v",   # lossy MPEG-4 part 2, .mp4
+    "xvid": "XVID",
+    "avc1": "avc1",   # H.264 where OpenCV's FFmpeg has an encoder
+}
+#: Codecs that reproduce BGR uint8 frames bit-exactly.
+LOSSLESS_CODECS = ("ffv1", "hfyu", "mpng")
+DEFAULT_CODEC = "ffv1"
+#: Relative fps difference between a video and its rig that is logged.
+FPS_WARN_REL = 1e-3
+
+
+def _cv2():
+    import cv2
+
+    return cv2
+
+
+def _size_str(w: int, h: int) -> str:
+    return f"{w}x{h}"
+
+
+class _Input:
+    """One opened video file (an OpenCV capture) and what its header says."""
+
+    def __init__(self, path: str):
+        cv2 = _cv2()
+        self.path = path
+        if not os.path.exists(path):
+            raise VideoError(f"{path}: file not found")
+        if os.path.isdir(path):
+            raise VideoError(f"{path}: is a folder, not a video file")
+        if os.path.getsize(path) == 0:
+            raise VideoError(f"{path}: video is empty (0 bytes)")
+        cap = cv2.VideoCapture(path, cv2.CAP_FFMPEG)
+        if not cap.isOpened():
+            cap.release()
+            raise VideoError(f"{path}: cannot open as a video (unknown format or codec, or damaged)")
+        self.cap = cap
+        self.width = int(round(cap.get(cv2.CAP_PROP_FRAME_WIDTH)))
+        self.height = int(round(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        n = cap.get(cv2.CAP_PROP_FRAME_COUNT)
+        #: frame count declared by the container, None when unknown
+        self.n_frames: int | None = int(round(n)) if np.isfinite(n) and n >= 0 else None
+        fps = cap.get(cv2.CAP_PROP_FPS)
+        self.fps: float | None = float(fps) if np.isfinite(fps) and fps > 0 else None
+        if self.n_frames == 0:
+            self.release()
+            raise VideoError(f"{path}: video is empty (no frames)")
+
+    def seek(self, start: int) -> None:
+        """Position on frame ``start``: seek, verify the position, else decode forward."""
+        if start == 0:
+            return
+        cv2 = _cv2()
+        if self.cap.set(cv2.CAP_PROP_POS_FRAMES, start) and \
+                int(round(self.cap.get(cv2.CAP_PROP_POS_FRAMES))) == start:
+            return
+        # inexact or unsupported seek: reopen and decode up to the start frame
+        self.cap.release()
+        self.cap = cv2.VideoCapture(self.path, cv2.CAP_FFMPEG)
+        for i in range(start):
+            if not self.cap.grab():
+                raise VideoError(_ended_msg(self.path, i, "before the start frame "
+                                            f"{start}"))
+
+    def read(self) -> np.ndarray | None:
+        ok, frame = self.cap.read()
+        return frame if ok and frame is not None else None
+
+    def release(self) -> None:
+        cap = getattr(self, "cap", None)
+        if cap is not None:
+            cap.release()
+            self.cap = None
+
+
+def _ended_msg(path: str, index: int, reason: str) -> str:
+    last = f"last readable frame {index - 1}" if index > 0 else "no readable frame"
+    return f"{path}: ends early at frame {index}: {last}; {reason}"
+
+
+class VideoSource:
+    """Frames of a rig's video(s), streamed; see :func:`open_video`.
+
+    Iterating yields, per frame, a list of ``(H, W, 3)`` uint8 BGR views in
+    rig camera order; :meth:`frames` also yields the frame index.
+
+    Attributes:
+        rig: the rig (possibly a subset of cameras).
+        paths: the video file(s).
+        start: index of the first frame yielded.
+        fps: the frame rate declared by the (first) video, else ``rig.fps``.
+        total_frames: frames in the file(s) as declared by their headers (None if unknown).
+        n_frames: frames this source yields (``total_frames - start``, capped by
+            ``max_frames``); None if unknown.
+    """
+
+    def __init__(self, rig, paths: str | os.PathLike | Sequence[str | os.PathLike],
+                 start: int = 0, max_frames: int | None = None):
+        if isinstance(paths, (str, os.PathLike)):
+            paths = [paths]
+        self.rig = rig
+        self.paths = tuple(os.fspath(p) for p in paths)
+        if isinstance(start, bool) or int(start) != start or start < 0:
+            raise ValueError(f"start: expected a non-negative integer, got {start!r}")
+        if max_frames is not None and (int(max_frames) != max_frames or max_frames < 0):
+            raise ValueError(f"max_frames: expected a non-negative integer or None, got {max_frames!r}")
+        self.start = int(start)
+        self.max_frames = None if max_frames is None else int(max_frames)
+        kind = rig.layout.kind
+        if kind == "quad":
+            if len(self.paths) != 1:
+                raise VideoError(f"a quad rig takes exactly one video, got {len(self.paths)} "
+                                 f"({', '.join(self.paths) or 'none'})")
+            self._plan = self._quad_plan()
+        elif kind == "separate":
+            names = rig.names
+            if len(self.paths) != len(names):
+                raise VideoError(f"a separate-video rig takes one video per camera "
+                                 f"({', '.join(names)}): expected {len(names)} files, got {len(self.paths)}")
+            self._plan = None
+        else:
+            raise VideoError(f"unknown rig layout kind {kind!r}")
+        self._inputs: list[_Input] | None = None
+        self._consumed = False
+        self._open()
+
+    # ---- opening and checks ------------------------------------------------------
+    def _quad_plan(self) -> list[tuple[int, int]]:
+        """(row, col) of the tile of each rig camera."""
+        tiles = list(self.rig.layout.tiles)
+        plan = []
+        for name in self.rig.names:
+            if name not in tiles:
+                raise VideoError(f"camera {name} is in no tile of the quad layout {tiles}")
+            k = tiles.index(name)
+            plan.append((k // 2, k % 2))
+        return plan
+
+    def _open(self) -> None:
+        inputs: list[_Input] = []
+        try:
+            for p in self.paths:
+                inputs.append(_Input(p))
+            self._check_sizes(inputs)
+            self.total_frames = self._check_counts(inputs)
+            if self.total_frames is not None and self.start >= self.total_frames:
+                raise VideoError(f"{inputs[0].path}: start frame {self.start} is past the end "
+                                 f"(the video has {self.total_frames} frames, last frame "
+                                 f"{self.total_frames - 1})")
+            for inp in inputs:
+                inp.seek(self.start)
+        except BaseException:
+            for inp in inputs:
+                inp.release()
+            raise
+        self._inputs = inputs
+        self.fps = inputs[0].fps or float(self.rig.fps)
+        if inputs[0].fps and abs(inputs[0].fps - self.rig.fps) > FPS_WARN_REL * self.rig.fps:
+            log.warning("%s: video frame rate %.3f differs from the rig's fps %.3f",
+                        inputs[0].path, inputs[0].fps, self.rig.fps)
+        n = None if self.total_frames is None else self.total_frames - self.start
+        if self.max_frames is not None:
+            n = self.max_frames if n is None else min(n, self.max_frames)
+        self.n_frames = n
+
+    def _expected_size(self, cam_index: int | None) -> tuple[int, int]:
+        if cam_index is None:  # quad
+            w, h = self.rig.tile_size
+            return 2 * w, 2 * h
+        return self.rig.cameras[cam_index].size
+
+    def _size_error(self, path: str, w: int, h: int, cam_index: int | None, where: str = "") -> VideoError:
+        ew, eh = self._expected_size(cam_index)
+        where = f"frame {where}: " if where != "" else ""
+        if cam_index is None:
+            tw, th = self.rig.tile_size
+            if w % 2 or h % 2:
+                return VideoError(f"{path}: {where}frame size {_size_str(w, h)} is odd; a quad frame holds "
+                                  f"2x2 equal tiles: expected {_size_str(ew, eh)} (tiles of {_size_str(tw, th)})")
+            return VideoError(f"{path}: {where}frame size {_size_str(w, h)} does not match the rig: expected "
+                              f"{_size_str(ew, eh)} (2x2 tiles of {_size_str(tw, th)})")
+        name = self.rig.cameras[cam_index].name
+        return VideoError(f"{path}: {where}frame size {_size_str(w, h)} does not match camera {name}: "
+                          f"expected {_size_str(ew, eh)}")
+
+    def _check_sizes(self, inputs: list[_Input]) -> None:
+        for k, inp in enumerate(inputs):
+            ci = None if self._plan is not None else k
+            if (inp.width, inp.height) != self._expected_size(ci):
+                raise self._size_error(inp.path, inp.width, inp.height, ci)
+
+    def _check_counts(self, inputs: list[_Input]) -> int | None:
+        counts = [inp.n_frames for inp in inputs]
+        if any(c is None for c in counts):
+            return None
+        longest = int(np.argmax(counts))
+        for inp, c in zip(inputs, counts):
+            if c < counts[longest]:
+                raise VideoError(_ended_msg(inp.path, c, f"{inputs[longest].path} has "
+                                            f"{counts[longest]} frames"))
+        return counts[0]
+
+    # ---- iteration -----------------------------------------------------------------
+    def frames(self) -> Iterator[tuple[int, list[np.ndarray]]]:
+        """Yield ``(frame index, views)``; views in rig camera order."""
+        if self._consumed or self._inputs is None:
+            self.close()
+            self._open()
+        self._consumed = True
+        inputs = self._inputs
+        i = self.start
+        count = 0
+        try:
+            while self.max_frames is None or count < self.max_frames:
+                raw = [inp.read() for inp in inputs]
+                got = [r is not None for r in raw]
+                if not any(got):
+                    if self.total_frames is not None and i < self.total_frames:
+                        raise VideoError(_ended_msg(inputs[0].path, i, f"the file header says "
+                                                    f"{self.total_frames} frames"))
+                    if i == self.start:
+                        raise VideoError(f"{inputs[0].path}: video is empty (no readable frame"
+                                         f"{'' if i == 0 else f' from frame {i}'})")
+                    return
+                if not all(got):
+                    bad = got.index(False)
+                    other = inputs[got.index(True)].path
+                    raise VideoError(_ended_msg(inputs[bad].path, i, f"{other} has frame {i}"))
+                yield i, self._views(raw, i)
+                i += 1
+                count += 1
+        finally:
+            self.close()
+
+    def __iter__(self) -> Iterator[list[np.ndarray]]:
+        for _, views in self.frames():
+            yield views
+
+    def __len__(self) -> int:
+        if self.n_frames is None:
+            raise TypeError("the number of frames of this video is unknown")
+        return self.n_frames
+
+    def _views(self, raw: list[np.ndarray], index: int) -> list[np.ndarray]:
+        if self._plan is None:
+            for k, (inp, f) in enumerate(zip(self._inputs, raw)):
+                if (f.shape[1], f.shape[0]) != self._expected_size(k):
+                    raise self._size_error(inp.path, f.shape[1], f.shape[0], k, where=index)
+            return [_bgr(f) for f in raw]
+        f = raw[0]
+        H, W = f.shape[:2]
+        if (W, H) != self._expected_size(None):
+            raise self._size_error(self._inputs[0].path, W, H, None, where=index)
+        f = _bgr(f)
+        w, h = self.rig.tile_size
+        return [np.ascontiguousarray(f[r * h:(r + 1) * h, c * w:(c + 1) * w]) for r, c in self._plan]
+
+    def close(self) -> None:
+        if self._inputs is not None:
+            for inp in self._inputs:
+                inp.release()
+            self._inputs = None
+
+    def __enter__(self) -> "VideoSource":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        with contextlib.suppress(Exception):
+            self.close()
+
+
+def _bgr(f: np.ndarray) -> np.ndarray:
+    if f.ndim == 2:
+        return np.repeat(f[:, :, None], 3, axis=2)
+    if f.shape[2] == 4:
+        return np.ascontiguousarray(f[:, :, :3])
+    return f
+
+
+def open_video(rig, paths: str | os.PathLike | Sequence[str | os.PathLike], start: int = 0,
+               max_frames: int | None = None) -> VideoSource:
+    """Open a rig's video(s) for streaming.
+
+    Args:
+        rig: the :class:`~mvtrack.rig.Rig` (or a ``rig.subset(names)``: only
+            those cameras' views are returned).
+        paths: one quad video for ``layout.kind: quad``; one video per camera of
+            ``rig.cameras`` (same order) for ``separate``.
+        start: first frame to yield (seek; the position is verified).
+        max_frames: yield at most this many frames.
+
+    Returns:
+        A :class:`VideoSource`; iterate it for lists of views in rig camera order.
+
+    Raises:
+        VideoError: missing/unreadable/empty file, frame size not matching the
+            rig (or odd for a quad), separate videos of different lengths,
+            ``start`` past the end. Damage found while streaming (a file that
+            ends before its declared length or before another camera's video)
+            is raised from the iteration, naming the last readable frame.
+    """
+    return VideoSource(rig, paths, start=start, max_frames=max_frames)
+
+
+def fourcc_of(codec: str) -> str:
+    """The FourCC of a codec name (``ffv1``, ``mjpg``, ... or any 4-character FourCC)."""
+    c = CODECS.get(codec.lower())
+    if c is None:
+        if len(codec) != 4:
+            raise VideoError(f"unknown codec {codec!r}: use one of {', '.join(CODECS)} or a 4-character FourCC")
+        c = codec
+    return c
+
+
+class VideoSink:
+    """Write a rig's views as a quad video or one video per camera (atomically).
+
+    ``write(views)`` takes one ``(h, w, 3)`` (or ``(h, w)`` grey) uint8 view per
+    camera of ``rig.cameras`` in that order. Quad tiles of cameras not in the
+    rig (a subset) and ``None`` tiles are black. Files are written beside the
+    targets under temporary names and renamed on :meth:`close`; used as a
+    context manager, an exception removes them instead.
+    """
+
+    def __init__(self, rig, paths: str | os.PathLike | Sequence[str | os.PathLike],
+                 codec: str = DEFAULT_CODEC, fps: float | None = None):
+        cv2 = _cv2()
+        if isinstance(paths, (str, os.PathLike)):
+            paths = [paths]
+        self.rig = rig
+        self.paths = tuple(os.fspath(p) for p in paths)
+        self.codec = codec
+        self.fps = float(rig.fps if fps is None else fps)
+        if not self.fps > 0:
+            raise ValueError(f"fps: expected a positive number, got {self.fps}")
+        self.n_written = 0
+        kind = rig.layout.kind
+        if kind == "quad":
+            if len(self.paths) != 1:
+                raise VideoError(f"a quad rig writes exactly one video, got {len(self.paths)} paths")
+            tiles = list(rig.layout.tiles)
+            for n in rig.names:
+                if n not in tiles:
+                    raise VideoError(f"camera {n} is in no tile of the quad layout {tiles}")
+            self._plan = [(tiles.index(n) // 2, tiles.index(n) % 2) for n in rig.names]
+            w, h = rig.tile_size
+            sizes = [(2 * w, 2 * h)]
+        elif kind == "separate":
+            if len(self.paths) != len(rig.cameras):
+                raise VideoError(f"a separate-video rig writes one video per camera "
+                                 f"({', '.join(rig.names)}): expected {len(rig.cameras)} paths, "
+                                 f"got {len(self.paths)}")
+            self._plan = None
+            sizes = [c.size for c in rig.cameras]
+        else:
+            raise VideoError(f"unknown rig layout kind {kind!r}")
+        fourcc = cv2.VideoWriter_fourcc(*fourcc_of(codec))
+        self._tmps: list[str] = []
+        self._writers = []
+        try:
+            for path, size in zip(self.paths, sizes):
+                tmp = atomic_tmp_path(path)
+                self._tmps.append(tmp)
+                wr = cv2.VideoWriter(tmp, cv2.CAP_FFMPEG, fourcc, self.fps, size, True)
+                if not wr.isOpened():
+                    wr.release()
+                    raise VideoError(f"{path}: cannot write a video with codec {codec!r} "
+                                     f"({os.path.splitext(path)[1] or 'no extension'}); try "
+                                     f"ffv1 in .avi (lossless) or mp4v in .mp4")
+                self._writers.append(wr)
+        except BaseException:
+            self.abort()
+            raise
+
+    @property
+    def lossless(self) -> bool:
+        return self.codec.lower() in LOSSLESS_CODECS
+
+    def _check(self, views: Sequence[np.ndarray]) -> list[np.ndarray]:
+        cams = self.rig.cameras
+        if len(views) != len(cams):
+            raise ValueError(f"views: expected {len(cams)} (one per camera {', '.join(self.rig.names)}), "
+                             f"got {len(views)}")
+        out = []
+        for k, (v, cam) in enumerate(zip(views, cams)):
+            v = np.asarray(v)
+            w, h = cam.size
+            if v.dtype != np.uint8 or not (v.shape == (h, w, 3) or v.shape == (h, w)):
+                raise ValueError(f"views[{k}] ({cam.name}): expected ({h}, {w}, 3) uint8, "
+                                 f"got {v.shape} {v.dtype}")
+            out.append(_bgr(v))
+        return out
+
+    def write(self, views: Sequence[np.ndarray]) -> None:
+        """Write one frame: ``views`` in rig camera order."""
+        if not self._writers:
+            raise VideoError(f"{self.paths[0]}: video already closed")
+        views = self._check(views)
+        if self._plan is None:
+            for wr, v in zip(self._writers, views):
+                wr.write(np.ascontiguousarray(v))
+        else:
+            w, h = self.rig.tile_size
+            frame = np.zeros((2 * h, 2 * w, 3), np.uint8)
+            for (r, c), v in zip(self._plan, views):
+                frame[r * h:(r + 1) * h, c * w:(c + 1) * w] = v
+            self._writers[0].write(frame)
+        self.n_written += 1
+
+    def close(self) -> None:
+        """Finish the files and rename them over the targets."""
+        if not self._writers:
+            return
+        for wr in self._writers:
+            wr.release()
+        self._writers = []
+        try:
+            for tmp, path in zip(self._tmps, self.paths):
+                if not os.path.exists(tmp) or os.path.getsize(tmp) == 0:
+                    raise VideoError(f"{path}: the video writer produced no file")
+            for tmp, path in zip(self._tmps, self.paths):
+                commit_tmp(tmp, path)
+        except BaseException:
+            self.abort()
+            raise
+        self._tmps = []
+
+    def abort(self) -> None:
+        """Drop the temporary files; the targets are left untouched."""
+        for wr in self._writers:
+            with contextlib.suppress(Exception):
+                wr.release()
+        self._writers = []
+        for tmp in self._tmps:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+        self._tmps = []
+
+    def __enter__(self) -> "VideoSink":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()

@@ -1,0 +1,310 @@
+"""Video I/O: quad and separate layouts, lossless round trips, every error with its message."""
+
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from mvtrack.camera import Camera
+from mvtrack.errors import VideoError
+from mvtrack.rig import Layout, Rig
+from mvtrack.video import LOSSLESS_CODECS, VideoSink, open_video
+
+TILE = (48, 32)  # (w, h) of one view: small, fast
+
+
+def make_rig(kind="quad", tiles=("cam1", "cam2", "cam3", "cam4"), n=4, size=TILE):
+    cams = tuple(Camera(name=f"cam{i + 1}", size=size) for i in range(n))
+    return Rig(fps=25.0, layout=Layout(kind, tuple(tiles) if kind == "quad" else ()), cameras=cams)
+
+
+def views_for(frame: int, n: int = 4, size=TILE, seed: int = 0) -> list[np.ndarray]:
+    """Distinct content per camera and frame: noise plus a camera/frame code in the corner."""
+    w, h = size
+    rng = np.random.default_rng(seed * 1000 + frame)
+    out = []
+    for k in range(n):
+        v = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        v[:4, :4] = (40 * (k + 1), frame % 256, 7)
+        out.append(v)
+    return out
+
+
+def write_quad(path, rig, n_frames, codec="ffv1"):
+    with VideoSink(rig, path, codec=codec) as sink:
+        for i in range(n_frames):
+            sink.write(views_for(i, len(rig.cameras)))
+    return path
+
+
+def raw_video(path, size, n_frames, fourcc="FFV1", fps=25.0):
+    wr = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*fourcc), fps, size, True)
+    assert wr.isOpened()
+    rng = np.random.default_rng(1)
+    for _ in range(n_frames):
+        wr.write(rng.integers(0, 256, (size[1], size[0], 3), dtype=np.uint8))
+    wr.release()
+    return str(path)
+
+
+# ---- round trips -------------------------------------------------------------------
+@pytest.mark.parametrize("codec", LOSSLESS_CODECS)
+def test_quad_roundtrip_lossless(tmp_path, codec):
+    rig = make_rig()
+    path = write_quad(str(tmp_path / "quad.avi"), rig, 5, codec=codec)
+    src = open_video(rig, path)
+    assert src.n_frames == 5 and src.total_frames == 5
+    assert src.fps == pytest.approx(25.0)
+    got = list(src)
+    assert len(got) == 5
+    for i, views in enumerate(got):
+        exp = views_for(i)
+        assert len(views) == 4
+        for v, e in zip(views, exp):
+            assert v.shape == (TILE[1], TILE[0], 3) and v.dtype == np.uint8
+            np.testing.assert_array_equal(v, e)
+
+
+def test_quad_tile_order_and_camera_order(tmp_path):
+    # Tiles listed out of camera order, one tile unused: views come back in
+    # rig camera order, and the raw frame has each camera in its tile.
+    rig = make_rig(tiles=("cam3", None, "cam1", "cam2"), n=3)
+    path = write_quad(str(tmp_path / "q.avi"), rig, 2)
+    cap = cv2.VideoCapture(path)
+    ok, frame = cap.read()
+    cap.release()
+    assert ok and frame.shape == (2 * TILE[1], 2 * TILE[0], 3)
+    w, h = TILE
+    exp = views_for(0, 3)
+    np.testing.assert_array_equal(frame[:h, :w], exp[2])        # top-left: cam3
+    np.testing.assert_array_equal(frame[:h, w:], 0)             # top-right: unused, black
+    np.testing.assert_array_equal(frame[h:, :w], exp[0])        # bottom-left: cam1
+    np.testing.assert_array_equal(frame[h:, w:], exp[1])        # bottom-right: cam2
+    views = next(iter(open_video(rig, path)))
+    for v, e in zip(views, exp):
+        np.testing.assert_array_equal(v, e)
+
+
+def test_quad_subset(tmp_path):
+    rig = make_rig()
+    path = write_quad(str(tmp_path / "q.avi"), rig, 3)
+    sub = rig.subset(["cam4", "cam2"])
+    for i, views in enumerate(open_video(sub, path)):
+        exp = views_for(i)
+        assert len(views) == 2
+        np.testing.assert_array_equal(views[0], exp[3])
+        np.testing.assert_array_equal(views[1], exp[1])
+
+
+def test_start_and_max_frames(tmp_path):
+    rig = make_rig()
+    path = write_quad(str(tmp_path / "q.avi"), rig, 8)
+    src = open_video(rig, path, start=5)
+    assert src.n_frames == 3
+    got = list(src.frames())
+    assert [i for i, _ in got] == [5, 6, 7]
+    for i, views in got:
+        np.testing.assert_array_equal(views[0], views_for(i)[0])
+    src = open_video(rig, path, start=2, max_frames=3)
+    assert src.n_frames == 3
+    assert [i for i, _ in src.frames()] == [2, 3, 4]
+    # iterating again reopens from the start frame
+    assert [i for i, _ in src.frames()] == [2, 3, 4]
+
+
+def test_start_lossy_seek_is_exact(tmp_path):
+    # mp4v has inter frames: the seek must still land on the requested frame.
+    rig = make_rig()
+    w, h = TILE
+    path = str(tmp_path / "q.mp4")
+    with VideoSink(rig, path, codec="mp4v") as sink:
+        for i in range(30):
+            sink.write([np.full((h, w, 3), 8 * i, np.uint8)] * 4)
+    views = next(iter(open_video(rig, path, start=17)))
+    assert abs(float(views[0].mean()) - 8 * 17) < 3
+
+
+def test_separate_roundtrip(tmp_path):
+    rig = make_rig("separate", n=3)
+    paths = [str(tmp_path / f"cam{k + 1}.avi") for k in range(3)]
+    with VideoSink(rig, paths) as sink:
+        for i in range(4):
+            sink.write(views_for(i, 3))
+    src = open_video(rig, paths)
+    assert src.n_frames == 4
+    for i, views in enumerate(src):
+        for v, e in zip(views, views_for(i, 3)):
+            np.testing.assert_array_equal(v, e)
+    # a subset takes the subset's files, in the subset's order
+    sub = rig.subset(["cam3", "cam1"])
+    views = next(iter(open_video(sub, [paths[2], paths[0]])))
+    np.testing.assert_array_equal(views[0], views_for(0, 3)[2])
+    np.testing.assert_array_equal(views[1], views_for(0, 3)[0])
+
+
+def test_sink_atomic(tmp_path):
+    rig = make_rig()
+    path = str(tmp_path / "out.avi")
+    sink = VideoSink(rig, path)
+    sink.write(views_for(0))
+    assert not os.path.exists(path)          # only a temporary file so far
+    sink.close()
+    assert os.path.exists(path)
+    assert [p for p in os.listdir(tmp_path) if p != "out.avi"] == []
+    # an exception inside the context removes the temporary file, keeps no target
+    path2 = str(tmp_path / "fail.avi")
+    with pytest.raises(RuntimeError):
+        with VideoSink(rig, path2) as sink:
+            sink.write(views_for(0))
+            raise RuntimeError("boom")
+    assert sorted(os.listdir(tmp_path)) == ["out.avi"]
+
+
+def test_sink_bad_views(tmp_path):
+    rig = make_rig()
+    with VideoSink(rig, str(tmp_path / "x.avi")) as sink:
+        with pytest.raises(ValueError, match=r"views: expected 4 \(one per camera"):
+            sink.write(views_for(0)[:3])
+        bad = views_for(0)
+        bad[1] = np.zeros((10, 10, 3), np.uint8)
+        with pytest.raises(ValueError, match=r"views\[1\] \(cam2\): expected \(32, 48, 3\) uint8, got \(10, 10, 3\) uint8"):
+            sink.write(bad)
+        sink.write(views_for(0))
+
+
+def test_sink_bad_codec(tmp_path):
+    rig = make_rig()
+    with pytest.raises(VideoError, match=r"unknown codec 'nonsense'"):
+        VideoSink(rig, str(tmp_path / "x.avi"), codec="nonsense")
+    with pytest.raises(VideoError, match=r"x\.zzz: cannot write a video with codec 'ffv1'"):
+        VideoSink(rig, str(tmp_path / "x.zzz"))
+    assert os.listdir(tmp_path) == []
+
+
+# ---- errors ------------------------------------------------------------------------------
+def test_wrong_size(tmp_path):
+    rig = make_rig()
+    path = raw_video(tmp_path / "big.avi", (100, 64), 2)
+    with pytest.raises(VideoError) as e:
+        open_video(rig, path)
+    assert str(e.value) == f"{path}: frame size 100x64 does not match the rig: expected 96x64 (2x2 tiles of 48x32)"
+
+
+def test_odd_size(tmp_path):
+    rig = make_rig()
+    # OpenCV's writer rounds sizes down to even: make the odd video as a GIF (Pillow)
+    from PIL import Image
+
+    frames = [Image.fromarray(np.full((64, 97, 3), 40 * i, np.uint8)) for i in range(2)]
+    path = str(tmp_path / "odd.gif")
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=40)
+    with pytest.raises(VideoError) as e:
+        open_video(rig, path)
+    assert str(e.value) == (f"{path}: frame size 97x64 is odd; a quad frame holds 2x2 equal tiles: "
+                            f"expected 96x64 (tiles of 48x32)")
+
+
+def test_separate_wrong_size(tmp_path):
+    rig = make_rig("separate", n=2)
+    a = raw_video(tmp_path / "a.avi", TILE, 2)
+    b = raw_video(tmp_path / "b.avi", (50, 32), 2)
+    with pytest.raises(VideoError) as e:
+        open_video(rig, [a, b])
+    assert str(e.value) == f"{b}: frame size 50x32 does not match camera cam2: expected 48x32"
+
+
+def test_missing_file(tmp_path):
+    path = str(tmp_path / "nothere.avi")
+    with pytest.raises(VideoError) as e:
+        open_video(make_rig(), path)
+    assert str(e.value) == f"{path}: file not found"
+
+
+def test_not_a_video(tmp_path):
+    path = tmp_path / "junk.avi"
+    path.write_bytes(b"this is not a video\n" * 50)
+    with pytest.raises(VideoError) as e:
+        open_video(make_rig(), str(path))
+    assert str(e.value) == f"{path}: cannot open as a video (unknown format or codec, or damaged)"
+
+
+def test_empty_file(tmp_path):
+    path = tmp_path / "empty.avi"
+    path.write_bytes(b"")
+    with pytest.raises(VideoError) as e:
+        open_video(make_rig(), str(path))
+    assert str(e.value) == f"{path}: video is empty (0 bytes)"
+
+
+def test_empty_video(tmp_path):
+    # a valid container with no frame in it
+    rig = make_rig()
+    path = str(tmp_path / "noframes.avi")
+    VideoSink(rig, path).close()
+    with pytest.raises(VideoError) as e:
+        open_video(rig, path)
+    assert str(e.value) == f"{path}: video is empty (no frames)"
+
+
+def test_truncated_file(tmp_path):
+    rig = make_rig()
+    full = write_quad(str(tmp_path / "full.avi"), rig, 10)
+    data = open(full, "rb").read()
+    path = str(tmp_path / "cut.avi")
+    with open(path, "wb") as fh:
+        fh.write(data[: int(len(data) * 0.6)])
+    src = open_video(rig, path)
+    assert src.n_frames == 10                  # the header still declares 10
+    seen = []
+    with pytest.raises(VideoError) as e:
+        for i, views in src.frames():
+            seen.append(i)
+            np.testing.assert_array_equal(views[0], views_for(i)[0])
+    k = len(seen)
+    assert 0 < k < 10
+    assert str(e.value) == (f"{path}: ends early at frame {k}: last readable frame {k - 1}; "
+                            f"the file header says 10 frames")
+
+
+def test_start_past_end(tmp_path):
+    rig = make_rig()
+    path = write_quad(str(tmp_path / "q.avi"), rig, 3)
+    with pytest.raises(VideoError) as e:
+        open_video(rig, path, start=3)
+    assert str(e.value) == f"{path}: start frame 3 is past the end (the video has 3 frames, last frame 2)"
+
+
+def test_separate_unequal_length(tmp_path):
+    rig = make_rig("separate", n=2)
+    a = raw_video(tmp_path / "a.avi", TILE, 6)
+    b = raw_video(tmp_path / "b.avi", TILE, 4)
+    with pytest.raises(VideoError) as e:
+        open_video(rig, [a, b])
+    assert str(e.value) == f"{b}: ends early at frame 4: last readable frame 3; {a} has 6 frames"
+
+
+def test_separate_unequal_length_found_while_streaming(tmp_path):
+    # headers agree (b declares 6) but b's data stops early: found while reading
+    rig = make_rig("separate", n=2)
+    a = raw_video(tmp_path / "a.avi", TILE, 6)
+    full = raw_video(tmp_path / "full.avi", TILE, 6)
+    data = open(full, "rb").read()
+    b = str(tmp_path / "b.avi")
+    with open(b, "wb") as fh:
+        fh.write(data[: int(len(data) * 0.6)])
+    n = 0
+    with pytest.raises(VideoError) as e:
+        for _ in open_video(rig, [a, b]):
+            n += 1
+    assert 0 < n < 6
+    assert str(e.value) == f"{b}: ends early at frame {n}: last readable frame {n - 1}; {a} has frame {n}"
+
+
+def test_wrong_number_of_files(tmp_path):
+    with pytest.raises(VideoError, match=r"a quad rig takes exactly one video, got 2"):
+        open_video(make_rig(), ["a.avi", "b.avi"])
+    with pytest.raises(VideoError, match=r"expected 3 files, got 1"):
+        open_video(make_rig("separate", n=3), ["a.avi"])
