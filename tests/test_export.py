@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import csv
 import io
+import warnings
 
-import bvhio  # independent BVH reader
 import ezc3d  # independent C3D reader (the writer is the c3d package)
 import numpy as np
 import pytest
@@ -20,6 +20,10 @@ from mvtrack.export import (EulerUnwrapper, axis_matrix, bvh_joint_order, csv_he
 from mvtrack.kinematics import apply_increment, forward_kinematics, markers_world, rest_pose
 from mvtrack.posefile import PoseFrame, write_poses
 from mvtrack.rotations import euler_to_matrix, exp_so3
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore", PendingDeprecationWarning)  # bvhio's "import glm"
+    import bvhio  # independent BVH reader
 
 FPS = 25.0
 
