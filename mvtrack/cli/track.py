@@ -1,0 +1,107 @@
+"""``mvtrack track RIG VIDEO... --body BODY --init INIT.jsonl -o POSES.jsonl``."""
+
+from __future__ import annotations
+
+import logging
+
+import click
+
+from . import command, progress_enabled
+
+log = logging.getLogger(__name__)
+
+
+def _camera_subset(rig, cameras: str | None):
+    if not cameras:
+        return rig, list(range(len(rig.cameras)))
+    names = [c.strip() for c in cameras.split(",") if c.strip()]
+    unknown = [n for n in names if n not in rig.names]
+    if unknown:
+        raise click.BadParameter(f"unknown camera {', '.join(unknown)} (the rig has {', '.join(rig.names)})",
+                                 param_hint="--cameras")
+    if len(set(names)) != len(names):
+        raise click.BadParameter("a camera is listed twice", param_hint="--cameras")
+    return rig.subset(names), [rig.names.index(n) for n in names]
+
+
+@command("track")
+@click.argument("rig_path", metavar="RIG", type=click.Path(dir_okay=False))
+@click.argument("videos", metavar="VIDEO...", nargs=-1, required=True)
+@click.option("--body", "body_path", required=True, type=click.Path(dir_okay=False),
+              help="Body model (body.yaml).")
+@click.option("--init", "init_path", required=True,
+              help="Initial pose (.jsonl; the line of frame --start, else the first line).")
+@click.option("-o", "--output", required=True, help="Output poses (.jsonl), - for stdout.")
+@click.option("--cameras", help="Track with these cameras only (comma-separated names).")
+@click.option("--start", type=click.IntRange(min=0), default=0, show_default=True,
+              help="First frame (the frame of the initial pose).")
+@click.option("--frames", type=click.IntRange(min=1), default=None, help="Track at most this many frames.")
+@click.option("--iterations", type=click.IntRange(min=1), default=None,
+              help="Gauss-Newton iterations per pyramid level [default: 3].")
+@click.option("--levels", type=click.IntRange(min=1), default=None, help="Pyramid levels [default: 3].")
+@click.option("--robust", type=click.Choice(["huber", "tukey", "none"]), default=None,
+              help="Robust weights of the equations [default: huber].")
+@click.option("--predict/--no-predict", default=None,
+              help="Start each frame from a damped constant-velocity prediction [default: on].")
+@click.option("--joint-limits/--no-joint-limits", default=None, help="Soft joint-angle limits [default: on].")
+@click.option("--backend", type=click.Choice(["numba", "pyrender", "egl", "osmesa", "auto"]), default="numba",
+              show_default=True, help="Renderer of the model's region and depth images.")
+def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, frames, iterations, levels,
+              robust, predict, joint_limits, backend):
+    """Track the body through the VIDEO(s) of the RIG from an initial pose.
+
+    VIDEO is one quad video (layout quad) or one video per camera in rig order
+    (layout separate). One pose line per frame is written as soon as it is
+    solved, with its status (ok, lost, diverged), residual, number of
+    equations, iterations and timings.
+    """
+    from dataclasses import replace
+
+    from ..body import load_body
+    from ..errors import InputError
+    from ..posefile import PoseReader, PoseWriter
+    from ..rig import load_rig
+    from ..tracker import TrackOptions, track
+    from ..video import open_video
+
+    rig = load_rig(rig_path)
+    body = load_body(body_path)
+    sub, idx = _camera_subset(rig, cameras)
+    paths = list(videos)
+    if rig.layout.kind == "separate" and cameras and len(paths) == len(rig.cameras):
+        paths = [paths[i] for i in idx]
+    init = None
+    reader = PoseReader(init_path)
+    for f in reader:
+        if init is None or f.frame == start:
+            init = f
+            if f.frame == start:
+                break
+    if init is None:
+        raise InputError(f"{reader.source}: no pose in the file")
+    if init.frame != start:
+        log.warning("%s: no pose for frame %d; using the pose of frame %d", reader.source, start, init.frame)
+    init_T = init.T_array(body, reader.source)
+    opts = TrackOptions(backend=backend)
+    changes = {k: v for k, v in dict(iterations=iterations, levels=levels, robust=robust, predict=predict,
+                                      joint_limits=joint_limits).items() if v is not None}
+    opts = replace(opts, **changes)
+    video = open_video(sub, paths, start=start, max_frames=frames)
+    total = video.n_frames
+    bar = None
+    if progress_enabled():
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, unit="frame", desc="track", leave=False, dynamic_ncols=True)
+    with PoseWriter(output) as sink:
+        try:
+            summary = track(sub, body, video, init_T, opts, sink, first_frame=start,
+                            progress=(lambda n: bar.update(1)) if bar is not None else None)
+        finally:
+            if bar is not None:
+                bar.close()
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(summary.status_counts.items()))
+    log.info("tracked %d frames with %d cameras in %.1f s (%.1f frames/s; %s)", summary.frames,
+             len(sub.cameras), summary.seconds, summary.fps, counts)
+    if summary.first_bad_frame is not None:
+        log.warning("first frame not ok: %d", summary.first_bad_frame)

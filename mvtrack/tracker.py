@@ -1,0 +1,543 @@
+"""The per-frame tracking loop (paper sections 2.5-2.6, with Gauss-Newton, pyramid and priors).
+
+For each frame pair (t, t+1):
+
+1. render every view once at the pose of frame t (region + depth images);
+2. back-project each foreground pixel (every ``2**level``-th pixel at level
+   ``level``) to a model point on its part, with its frame-t grey level as
+   reference (:func:`mvtrack.equations.extract_points`);
+3. start from the pose of frame t moved by a damped constant-velocity
+   prediction; coarse to fine over the image pyramid, several Gauss-Newton
+   iterations per level: the model points move with the current estimate
+   (no re-render), their warped residuals against the frame t+1 image and
+   its gradients give one stacked least-squares system over all views
+   (:mod:`mvtrack.equations`), robustly weighted (Huber / Tukey on a MAD
+   scale), plus soft joint-angle limits; the damped solve
+   (:mod:`mvtrack.solver`) gives the increment, integrated exactly;
+4. check the frame (equations left, residual against the no-motion
+   residual, solve conditioning) and stream it out with its status.
+
+The images are undistorted onto the cameras' own ``K`` first, so everything
+downstream is pinhole.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from . import equations as eq
+from .body import Body
+from .camera import Camera
+from .errors import InputError, TrackingError
+from .imageops import Undistorter, gradients, half, level_camera, max_levels, to_grey
+from .kinematics import Pose, forward_kinematics, increment_between, pose_from_world
+from .posefile import PoseFrame
+from .solver import SolverOptions, solve_increment
+
+log = logging.getLogger(__name__)
+
+#: MAD -> standard deviation of a normal distribution.
+MAD_TO_SIGMA = 1.4826
+#: Smallest robust residual scale (grey levels): image noise and quantisation floor.
+MIN_SIGMA = 2.0
+#: Use every k-th residual for the robust scale (a median over ~1/k of the points is plenty).
+SCALE_SUBSAMPLE = 3
+#: Standard tuning constants of the robust functions (95 % efficiency at the normal).
+ROBUST_K = {"huber": 1.345, "tukey": 4.685, "none": 1.0}
+#: Largest rotation (rad) and translation (m) of one Gauss-Newton step; longer steps are scaled down.
+MAX_STEP_ROT = 0.35
+MAX_STEP_TRANS = 0.15
+#: Stop iterating at a level when the step is below this (rad, or m).
+CONVERGED_STEP = 2e-4
+#: Soft joint limits: largest rotation (rad) of a part relative to its parent, by part name
+#: prefix (the default body's parts; other bodies' parts are unlimited).
+JOINT_MAX_ANGLE = {"head": np.deg2rad(90), "chest": np.deg2rad(75), "waist": np.deg2rad(75),
+                   "forearm": np.deg2rad(165), "shin": np.deg2rad(165), "thigh": np.deg2rad(140)}
+#: Weight of a joint-limit violation relative to the mean data diagonal of the rotation columns.
+JOINT_LIMIT_WEIGHT = 1.0
+#: A frame is 'lost' when fewer equations than this remain (body out of view).
+MIN_EQUATIONS = 50
+#: A frame is 'diverged' when its final residual exceeds this factor times the residual
+#: with no motion at all (and the noise floor).
+DIVERGE_RATIO = 2.0
+#: Damped-velocity factor of the motion prediction (measured; see README).
+PREDICT_DAMPING = 0.7
+
+STATUS_OK, STATUS_LOST, STATUS_DIVERGED = "ok", "lost", "diverged"
+
+
+@dataclass(frozen=True)
+class TrackOptions:
+    """Settings of :func:`track` (defaults chosen by measurement on simulated sequences).
+
+    Attributes:
+        iterations: Gauss-Newton iterations per pyramid level.
+        levels: pyramid levels (1 = full resolution only); capped by the view size.
+        robust: ``huber`` | ``tukey`` | ``none``.
+        robust_k: threshold of the robust function in units of the MAD scale
+            (None: the standard constant of the function).
+        predict: start each frame from a damped constant-velocity prediction.
+        predict_damping: fraction of the last frame's motion predicted.
+        joint_limits: soft limits on each part's rotation from its parent.
+        boundary_weight: static weight of pixels on region boundaries.
+        max_points: cap on model points per view and level (random subset; 0 = all).
+        solver: damping of the solve.
+        backend: renderer backend (``numba``, ``pyrender``, ...).
+        seed: for the point subsets.
+    """
+
+    iterations: int = 3
+    levels: int = 3
+    robust: str = "huber"
+    robust_k: float | None = None
+    predict: bool = True
+    predict_damping: float = PREDICT_DAMPING
+    joint_limits: bool = True
+    boundary_weight: float = 0.3
+    max_points: int = 0
+    solver: SolverOptions = field(default_factory=SolverOptions)
+    backend: str = "numba"
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.iterations < 1:
+            raise InputError(f"iterations: expected at least 1, got {self.iterations}")
+        if self.levels < 1:
+            raise InputError(f"levels: expected at least 1, got {self.levels}")
+        if self.robust not in eq.ROBUST_KINDS:
+            raise InputError(f"robust: expected one of {', '.join(eq.ROBUST_KINDS)}, got {self.robust!r}")
+
+
+@dataclass
+class FrameResult:
+    """What the solve of one frame reports (written as extra keys of the pose line)."""
+
+    status: str
+    residual: float           # RMS warped residual at the final pose (grey levels, level 0)
+    residual_start: float     # ... with no motion (frame difference on the model)
+    n_equations: int          # equations at level 0 at the final pose
+    iterations: int           # Gauss-Newton iterations over all levels
+    cond: float               # condition number of the data (last solve, Jacobi-scaled)
+    flags: list
+    timings: dict             # ms: render, build, solve (gradients and io added by track)
+
+    def extra(self) -> dict:
+        return {"residual": round(self.residual, 4), "residual_start": round(self.residual_start, 4),
+                "n_equations": self.n_equations, "iterations": self.iterations,
+                "cond": float(f"{self.cond:.4g}") if np.isfinite(self.cond) else None,
+                "flags": list(self.flags),
+                "timings": {k: round(v, 3) for k, v in self.timings.items()}}
+
+
+# ---------------------------------------------------------------------------
+# fast pose arithmetic (vectorised versions of kinematics.apply_increment / FK)
+
+
+class PoseMath:
+    """Vectorised increment integration and forward kinematics for one body.
+
+    Equal to :func:`mvtrack.kinematics.apply_increment` and
+    :func:`forward_kinematics` (tested) without the per-part Python work.
+    """
+
+    def __init__(self, body: Body):
+        self.body = body
+        cols = eq.Columns(body)
+        self.col_part = cols.part
+        self.col_code = cols.code
+        self.P = len(body.parts)
+        self.root = int(np.flatnonzero(body.parent_index < 0)[0])
+        self.parent = body.parent_index
+        self.offsets = body.joint_offsets
+
+    def apply(self, pose: Pose, delta: np.ndarray) -> Pose:
+        V = np.zeros((self.P, 6))
+        V[self.col_part, self.col_code] = delta
+        w = V[:, 3:]
+        th = np.linalg.norm(w, axis=1)
+        small = th < 1e-8
+        ths = np.where(small, 1.0, th)
+        a = np.where(small, 1.0 - th**2 / 6, np.sin(ths) / ths)
+        b = np.where(small, 0.5 - th**2 / 24, (1 - np.cos(ths)) / ths**2)
+        Kx = np.zeros((self.P, 3, 3))
+        Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+        Kx[:, 1, 0], Kx[:, 2, 0], Kx[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+        E = np.eye(3) + a[:, None, None] * Kx + b[:, None, None] * (Kx @ Kx)
+        t = pose.t_root + pose.R_local[self.root] @ V[self.root, :3]
+        return Pose(pose.R_local @ E, t)
+
+    def fk(self, pose: Pose) -> np.ndarray:
+        return forward_kinematics(self.body, pose)
+
+    @staticmethod
+    def orthonormalize(pose: Pose) -> Pose:
+        U, _, Vt = np.linalg.svd(pose.R_local)
+        D = np.ones((len(U), 3))
+        D[:, 2] = np.sign(np.linalg.det(U @ Vt))
+        return Pose((U * D[:, None, :]) @ Vt, pose.t_root.copy())
+
+
+# ---------------------------------------------------------------------------
+# per-view image state
+
+
+class ViewImages:
+    """The pyramid of one view's frame: per level an interleaved (h, w, 3) float32 stack."""
+
+    def __init__(self, camera: Camera, levels: int):
+        self.cameras = [level_camera(camera, lev) for lev in range(levels)]
+        self.stacks = [np.zeros((c.height, c.width, 3), np.float32) for c in self.cameras]
+
+    def fill(self, grey: np.ndarray) -> None:
+        img = grey
+        for lev, st in enumerate(self.stacks):
+            if lev > 0:
+                img = half(img)
+            gx, gy = gradients(img)
+            st[:, :, 0] = img
+            st[:, :, 1] = gx
+            st[:, :, 2] = gy
+
+
+class Tracker:
+    """Frame-to-frame solver for one body and a set of (undistorted, pinhole) cameras.
+
+    Args:
+        body: the body model.
+        cameras: the rig's cameras (distortion allowed: views are undistorted).
+        options: :class:`TrackOptions`.
+        renderer: object with ``render_all(T_world_part) -> [(labels, depth)]`` for
+            the pinhole cameras; default :class:`mvtrack.render.Renderer`.
+    """
+
+    def __init__(self, body: Body, cameras, options: TrackOptions = TrackOptions(), renderer=None):
+        self.body = body
+        self.options = options
+        self.undistort = [Undistorter(c) for c in cameras]
+        self.cameras = [u.camera for u in self.undistort]
+        for c in self.cameras:
+            if abs(float(c.K[0, 1])) > 1e-9:
+                raise InputError(f"camera {c.name}: a skewed K (K[0,1] = {float(c.K[0, 1])}) is not supported")
+        self.levels = min(options.levels, min(max_levels(c.size) for c in self.cameras))
+        if self.levels < options.levels:
+            log.info("track: %d pyramid levels (views too small for %d)", self.levels, options.levels)
+        self.cols = eq.Columns(body)
+        self.math = PoseMath(body)
+        if renderer is None:
+            from .render import Renderer
+
+            renderer = Renderer(body, self.cameras, backend=options.backend)
+        self.renderer = renderer
+        self.images = [[ViewImages(c, self.levels) for c in self.cameras] for _ in range(2)]
+        self._cur = 0
+        self.bufs = [[eq.PointBuffer(c.size, 2**lev, len(body.parts)) for lev in range(self.levels)]
+                     for c in self.cameras]
+        self.resid = [[np.zeros(len(b.ref)) for b in vb] for vb in self.bufs]
+        self.ne = eq.NormalEquations(len(body.parts), self.cols.n)
+        self.T_cam_world = [c.T_cam_world for c in self.cameras]
+        self.T_world_cam = [c.T_world_cam for c in self.cameras]
+        self.kind = eq.ROBUST_KINDS[options.robust]
+        self.robust_k = options.robust_k if options.robust_k is not None else ROBUST_K[options.robust]
+        self.rng = np.random.default_rng(options.seed)
+        self._limits = self._joint_limit_table()
+
+    # ---- images ----------------------------------------------------------------
+    def load(self, views) -> None:
+        """Undistort and pyramid a frame's views into the 'next' buffer."""
+        nxt = self.images[1 - self._cur]
+        if len(views) != len(self.cameras):
+            raise InputError(f"expected {len(self.cameras)} views per frame, got {len(views)}")
+        for vi, (view, und) in enumerate(zip(views, self.undistort)):
+            nxt[vi].fill(und(to_grey(view)))
+
+    def advance(self) -> None:
+        """The 'next' frame becomes the reference frame."""
+        self._cur = 1 - self._cur
+
+    @property
+    def ref_images(self) -> list[ViewImages]:
+        return self.images[self._cur]
+
+    @property
+    def next_images(self) -> list[ViewImages]:
+        return self.images[1 - self._cur]
+
+    # ---- priors ----------------------------------------------------------------
+    def _joint_limit_table(self) -> list[tuple[int, float, np.ndarray]]:
+        out = []
+        for j, part in enumerate(self.body.parts):
+            if self.body.parent_index[j] < 0 or not part.dof:
+                continue
+            for prefix, lim in JOINT_MAX_ANGLE.items():
+                if part.name.startswith(prefix):
+                    sl = self.body.layout.part_slice(j)
+                    codes = self.cols.code[sl] - 3
+                    out.append((j, float(lim), np.arange(sl.start, sl.stop), codes))
+        return out
+
+    def _add_joint_limits(self, pose: Pose, weight_scale: float) -> int:
+        """Soft limits: rows ``theta - theta_max`` on parts rotated beyond their limit."""
+        from .rotations import log_so3
+
+        n = 0
+        for j, lim, cols, codes in self._limits:
+            w = log_so3(pose.R_local[j])
+            th = float(np.linalg.norm(w))
+            if th <= lim:
+                continue
+            axis = w / th                    # d theta / d delta (right increment) = axis^T
+            A = axis[codes][None, :]
+            self.ne.add_rows(cols, A, np.array([lim - th]), JOINT_LIMIT_WEIGHT * weight_scale)
+            n += 1
+        return n
+
+    # ---- the frame solve -------------------------------------------------------------
+    def _robust_c(self, n_views_pts) -> float:
+        if self.kind == eq.ROBUST_NONE:
+            return 1.0
+        parts = [self.resid[vi][lev][:n:SCALE_SUBSAMPLE] for vi, lev, n in n_views_pts]
+        r = np.concatenate(parts) if parts else np.zeros(0)
+        r = np.abs(r[np.isfinite(r)])
+        sigma = MAD_TO_SIGMA * float(np.median(r)) if r.size else MIN_SIGMA
+        return self.robust_k * max(sigma, MIN_SIGMA)
+
+    def _pass(self, pts_level, lev: int, T: np.ndarray, robust_c: float, do_matrix: bool) -> None:
+        for vi, pts in enumerate(pts_level):
+            eq.accumulate(self.ne, pts, T, self.T_cam_world[vi], self.next_images[vi].cameras[lev].K,
+                          self.next_images[vi].stacks[lev], self.kind, robust_c, self.resid[vi][lev],
+                          do_matrix)
+
+    def extract(self, T_ref: np.ndarray, renders) -> list[list[eq.PointSet]]:
+        """Model points per view and level from the renders at the reference pose."""
+        out = []
+        for vi, (labels, depth) in enumerate(renders):
+            cam = self.cameras[vi]
+            per = []
+            for lev in range(self.levels):
+                pts = eq.extract_points(labels, depth, cam.K, self.T_world_cam[vi], T_ref, self.cols.active,
+                                        self.ref_images[vi].stacks[lev][:, :, 0], 2**lev,
+                                        self.options.boundary_weight, self.bufs[vi][lev])
+                if self.options.max_points and pts.n > self.options.max_points:
+                    pts = pts.take(self.options.max_points, self.rng)
+                per.append(pts)
+            out.append(per)
+        return out
+
+    def solve_frame(self, pose_ref: Pose, renders, delta_pred: np.ndarray | None = None,
+                    iterations: int | None = None) -> tuple[Pose, FrameResult]:
+        """Estimate the pose at the 'next' frame from the reference frame's pose and renders.
+
+        Args:
+            pose_ref: pose at the reference frame (the renders' pose).
+            renders: per view (labels, depth) at ``pose_ref``.
+            delta_pred: (n,) predicted increment to start from (None: zero).
+            iterations: override of ``options.iterations``.
+
+        Returns:
+            (pose at the next frame, :class:`FrameResult`).
+        """
+        opt = self.options
+        iters = opt.iterations if iterations is None else iterations
+        t0 = time.perf_counter()
+        T_ref = self.math.fk(pose_ref)
+        pts = self.extract(T_ref, renders)
+        t_build = time.perf_counter() - t0
+        t_solve = 0.0
+        ne = self.ne
+        is_trans = self.cols.is_trans
+        # residual with no motion (the frame difference on the model) at level 0
+        t1 = time.perf_counter()
+        ne.reset()
+        self._pass([p[0] for p in pts], 0, T_ref, 1.0, False)
+        rms_start = ne.rms
+        pose = pose_ref if delta_pred is None else self.math.apply(pose_ref, delta_pred)
+        flags: set[str] = set()
+        n_it = 0
+        cond = float("nan")
+        failed = False
+        for lev in reversed(range(self.levels)):
+            level_pts = [p[lev] for p in pts]
+            sizes = [(vi, lev, p.n) for vi, p in enumerate(level_pts)]
+            T = self.math.fk(pose)
+            robust_c = 1.0
+            if self.kind != eq.ROBUST_NONE:
+                ne.reset()
+                self._pass(level_pts, lev, T, 1.0, False)
+                robust_c = self._robust_c(sizes)
+            for it in range(iters):
+                last = lev == 0
+                ne.reset()
+                self._pass(level_pts, lev, T, robust_c, True)
+                if ne.n_equations < MIN_EQUATIONS:
+                    break
+                ts = time.perf_counter()
+                H, g = ne.finish(T, self.cols)
+                rot_scale = float(np.mean(np.diag(H)[~is_trans])) if np.any(~is_trans) else 1.0
+                if opt.joint_limits and self._limits and self._add_joint_limits(pose, rot_scale):
+                    flags.add("joint_limit")
+                sol = solve_increment(H, g, is_trans, opt.solver, check=last)
+                n_it += 1
+                if last:
+                    cond = sol.cond_data
+                    flags.update(f for f in sol.flags if f in ("ill_conditioned",))
+                if not sol.ok:
+                    flags.update(sol.flags)
+                    failed = True
+                    t_solve += time.perf_counter() - ts
+                    break
+                d = sol.delta
+                rot = np.abs(d[~is_trans]).max(initial=0.0)
+                tra = np.abs(d[is_trans]).max(initial=0.0)
+                s = min(1.0, MAX_STEP_ROT / max(rot, 1e-12), MAX_STEP_TRANS / max(tra, 1e-12))
+                if s < 1.0:
+                    d = d * s
+                    flags.add("step_clamped")
+                pose = self.math.apply(pose, d)
+                T = self.math.fk(pose)
+                t_solve += time.perf_counter() - ts
+                if self.kind != eq.ROBUST_NONE:
+                    robust_c = self._robust_c(sizes)
+                if max(rot, tra) * s < CONVERGED_STEP:
+                    break
+            if failed:
+                break
+        pose = PoseMath.orthonormalize(pose)
+        ne.reset()
+        T = self.math.fk(pose)
+        self._pass([p[0] for p in pts], 0, T, 1.0, False)
+        rms = ne.rms
+        n_eq = ne.n_equations
+        t_build += time.perf_counter() - t1 - t_solve
+        status = STATUS_OK
+        if n_eq < MIN_EQUATIONS:
+            status = STATUS_LOST
+            flags.add("few_equations")
+        elif failed or not np.isfinite(rms):
+            status = STATUS_DIVERGED
+        elif rms > DIVERGE_RATIO * max(rms_start, MIN_SIGMA):
+            status = STATUS_DIVERGED
+            flags.add("residual_grew")
+        elif "ill_conditioned" in flags:
+            status = STATUS_DIVERGED
+        res = FrameResult(status, rms, rms_start, n_eq, n_it, cond, sorted(flags),
+                          {"build": 1e3 * t_build, "solve": 1e3 * t_solve})
+        return pose, res
+
+
+# ---------------------------------------------------------------------------
+# the loop
+
+
+@dataclass
+class TrackSummary:
+    """What :func:`track` returns."""
+
+    frames: int = 0
+    status_counts: dict = field(default_factory=dict)
+    first_bad_frame: int | None = None
+    seconds: float = 0.0
+    fps: float = 0.0
+    mean_timings: dict = field(default_factory=dict)
+    backend: str = ""
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = TrackOptions(), sink=None,
+          first_frame: int = 0, renderer=None, progress=None) -> TrackSummary:
+    """Track ``body`` through ``video`` from the initial pose ``init_T``.
+
+    Args:
+        rig: the :class:`~mvtrack.rig.Rig` (its cameras in the video's view order).
+        body: the body model.
+        video: iterable of frames, each a list of (H, W, 3) BGR (or (H, W) grey) views
+            in ``rig.cameras`` order; its first frame is the frame of ``init_T``.
+        init_T: (P, 4, 4) ``T_world_part`` at the first frame.
+        options: :class:`TrackOptions`.
+        sink: object with ``write(PoseFrame)`` (e.g. :class:`~mvtrack.posefile.PoseWriter`);
+            one frame is written as soon as it is solved (the first frame is ``init_T``).
+        first_frame: frame index of the video's first frame (for numbering and time).
+        renderer: optional renderer for the pinhole cameras (see :class:`Tracker`).
+        progress: optional callable ``progress(n_frames_done)``.
+
+    Returns:
+        :class:`TrackSummary`.
+    """
+    init_T = np.asarray(init_T, float)
+    if init_T.shape != (len(body.parts), 4, 4):
+        raise InputError(f"initial pose: expected {len(body.parts)} parts, got {init_T.shape[0]}")
+    tracker = Tracker(body, rig.cameras, options, renderer)
+    fps = float(rig.fps)
+    summary = TrackSummary(backend=getattr(tracker.renderer, "backend", ""))
+    counts: dict[str, int] = {}
+    sums: dict[str, float] = {}
+    t_start = time.perf_counter()
+    pose = pose_from_world(body, init_T)
+    prev_pose: Pose | None = None
+    it = iter(video)
+    frame = first_frame
+    n = 0
+    while True:
+        t_io = time.perf_counter()
+        try:
+            views = next(it)
+        except StopIteration:
+            break
+        t_io = time.perf_counter() - t_io
+        tg = time.perf_counter()
+        tracker.load(views)
+        t_grad = time.perf_counter() - tg
+        if n == 0:
+            tracker.advance()
+            status, extra = STATUS_OK, {"residual": 0.0, "n_equations": 0, "iterations": 0, "init": True}
+            timings = {"gradients": 1e3 * t_grad}
+        else:
+            tr = time.perf_counter()
+            T_ref = tracker.math.fk(pose)
+            renders = tracker.renderer.render_all(T_ref)
+            t_render = time.perf_counter() - tr
+            delta_pred = None
+            if options.predict and prev_pose is not None:
+                delta_pred = options.predict_damping * increment_between(body, prev_pose, pose)
+            new_pose, res = tracker.solve_frame(pose, renders, delta_pred)
+            if res.status == STATUS_DIVERGED and delta_pred is not None:
+                # the prediction may have thrown the solve off: retry from the reference pose
+                new_pose2, res2 = tracker.solve_frame(pose, renders, None)
+                if res2.status == STATUS_OK or res2.residual < res.residual:
+                    new_pose, res = new_pose2, res2
+                    res.flags = sorted(set(res.flags) | {"retried"})
+            prev_pose, pose = pose, new_pose
+            tracker.advance()
+            status = res.status
+            res.timings["render"] = 1e3 * t_render
+            res.timings["gradients"] = 1e3 * t_grad
+            extra = res.extra()
+            timings = res.timings
+        tw = time.perf_counter()
+        if sink is not None:
+            timings["io"] = 1e3 * t_io
+            extra["timings"] = {k: round(v, 3) for k, v in timings.items()}
+            sink.write(PoseFrame.from_T(frame, frame / fps, status, body, tracker.math.fk(pose), extra))
+        timings["io"] = 1e3 * (t_io + time.perf_counter() - tw)
+        for k, v in timings.items():
+            sums[k] = sums.get(k, 0.0) + v
+        counts[status] = counts.get(status, 0) + 1
+        if status != STATUS_OK and summary.first_bad_frame is None:
+            summary.first_bad_frame = frame
+        frame += 1
+        n += 1
+        if progress is not None:
+            progress(n)
+    if n == 0:
+        raise TrackingError("the video has no frames to track")
+    summary.frames = n
+    summary.status_counts = counts
+    summary.seconds = time.perf_counter() - t_start
+    summary.fps = n / summary.seconds if summary.seconds > 0 else 0.0
+    summary.mean_timings = {k: v / n for k, v in sums.items()}
+    return summary
