@@ -23,8 +23,8 @@ How it works:
   horizontal top edge; the rule OpenGL rasterisers use).
 - Depth is interpolated perspective-correctly: ``1 / z`` is affine in screen
   space; its plane through the (unsnapped) projected vertices is evaluated at
-  each pixel centre and inverted; the z-buffer holds ``1 / z`` (larger is nearer; ties keep the
-  triangle drawn first).
+  each pixel centre and inverted; the z-buffer holds ``1 / z`` (larger is
+  nearer; ties keep the triangle drawn first).
 - Triangles are clipped at ``z = near`` (a polygon of up to four vertices, drawn
   as a fan), so geometry behind the camera never appears.
 - With ``cull_back`` a triangle whose vertices appear clockwise from the camera
@@ -50,21 +50,22 @@ DEFAULT_NEAR = 0.05
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _draw_triangle(u0, v0, w0, u1, v1, w1, u2, v2, w2, label, cull_back, labels, invz):
+def _snap(u):
+    """Pixel coordinate -> int64 fixed point (1/SUBPIXEL px)."""
+    return np.int64(np.round(u * SUBPIXEL))
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _draw_triangle(x0, y0, u0, v0, w0, x1, y1, u1, v1, w1, x2, y2, u2, v2, w2,
+                   label, cull_back, labels, invz):
     """Scan-convert one projected triangle.
 
-    ``u*, v*``: pixel coordinates of the vertices (float); ``w*``: their 1/z.
-    Coverage uses the vertices snapped to 1/SUBPIXEL px (exact integer edge
-    functions); depth is the exact plane of 1/z through the unsnapped vertices,
-    clamped to the vertices' range. Writes ``labels`` (H, W) uint8 and
-    ``invz`` (H, W) float32 in place.
+    ``u*, v*``: pixel coordinates of the vertices (float); ``x*, y*``: the same
+    snapped by :func:`_snap`; ``w*``: their 1/z. Coverage uses the snapped
+    vertices (exact integer edge functions); depth is the exact plane of 1/z
+    through the unsnapped vertices, clamped to the vertices' range. Writes
+    ``labels`` (H, W) uint8 and ``invz`` (H, W) float32 in place.
     """
-    x0 = np.int64(np.round(u0 * SUBPIXEL))
-    y0 = np.int64(np.round(v0 * SUBPIXEL))
-    x1 = np.int64(np.round(u1 * SUBPIXEL))
-    y1 = np.int64(np.round(v1 * SUBPIXEL))
-    x2 = np.int64(np.round(u2 * SUBPIXEL))
-    y2 = np.int64(np.round(v2 * SUBPIXEL))
     area = (x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0)
     if area == 0:
         return
@@ -111,24 +112,58 @@ def _draw_triangle(u0, v0, w0, u1, v1, w1, u2, v2, w2, label, cull_back, labels,
     t0 = 0 if (a0 > 0 or (a0 == 0 and b0 > 0)) else 1
     t1 = 0 if (a1 > 0 or (a1 == 0 and b1 > 0)) else 1
     t2 = 0 if (a2 > 0 or (a2 == 0 and b2 > 0)) else 1
+    # per row, the run of pixel columns inside all three edges, found exactly
+    # from the integer edge functions: E_k(ix) = e_k + A_k (ix - ix0) >= t_k
+    s0 = a0 * SUBPIXEL
+    s1 = a1 * SUBPIXEL
+    s2 = a2 * SUBPIXEL
     px0 = ix0 * SUBPIXEL
+    n = ix1 - ix0
     for iy in range(iy0, iy1 + 1):
         py = iy * SUBPIXEL
-        e0 = a0 * (px0 - x1) + b0 * (py - y1)
-        e1 = a1 * (px0 - x2) + b1 * (py - y2)
-        e2 = a2 * (px0 - x0) + b2 * (py - y0)
+        e0 = a0 * (px0 - x1) + b0 * (py - y1) - t0
+        e1 = a1 * (px0 - x2) + b1 * (py - y2) - t1
+        e2 = a2 * (px0 - x0) + b2 * (py - y0) - t2
+        lo = _span_lo(e0, s0, 0)
+        lo = _span_lo(e1, s1, lo)
+        lo = _span_lo(e2, s2, lo)
+        hi = _span_hi(e0, s0, n)
+        hi = _span_hi(e1, s1, hi)
+        hi = _span_hi(e2, s2, hi)
+        if lo > hi:
+            continue
+        zrow = invz[iy]
+        lrow = labels[iy]
         wrow = w0 + gu * (ix0 - u0) + gv * (iy - v0)
-        for ix in range(ix0, ix1 + 1):
-            if e0 >= t0 and e1 >= t1 and e2 >= t2:
-                w = wrow + gu * (ix - ix0)
-                w = min(max(w, wmin), wmax)
-                iz = np.float32(w)
-                if iz > invz[iy, ix]:
-                    invz[iy, ix] = iz
-                    labels[iy, ix] = label
-            e0 += a0 * SUBPIXEL
-            e1 += a1 * SUBPIXEL
-            e2 += a2 * SUBPIXEL
+        for d in range(lo, hi + 1):
+            w = min(max(wrow + gu * d, wmin), wmax)
+            iz = np.float32(w)
+            ix = ix0 + d
+            if iz > zrow[ix]:
+                zrow[ix] = iz
+                lrow[ix] = label
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _span_lo(e, step, lo):
+    """Smallest d >= lo with e + step * d >= 0 (any d when step == 0 and e >= 0)."""
+    if step > 0:
+        if e < 0:
+            return max(lo, -(e // step))  # ceil(-e / step)
+        return lo
+    if step == 0 and e < 0:
+        return np.int64(1) << 62  # empty
+    return lo
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _span_hi(e, step, hi):
+    """Largest d <= hi with e + step * d >= 0."""
+    if step < 0:
+        if e < 0:
+            return np.int64(-1)
+        return min(hi, e // (-step))
+    return hi
 
 
 @njit(cache=True, nogil=True, fastmath=True)
@@ -149,8 +184,8 @@ def _project_draw(ax, ay, az, bx, by, bz, cx_, cy_, cz, K, label, cull_back, lab
     if (abs(ua) > lim or abs(va) > lim or abs(ub) > lim or abs(vb) > lim
             or abs(uc) > lim or abs(vc) > lim):
         return
-    _draw_triangle(ua, va, 1.0 / az, ub, vb, 1.0 / bz, uc, vc, 1.0 / cz,
-                   label, cull_back, labels, invz)
+    _draw_triangle(_snap(ua), _snap(va), ua, va, 1.0 / az, _snap(ub), _snap(vb), ub, vb, 1.0 / bz,
+                   _snap(uc), _snap(vc), uc, vc, 1.0 / cz, label, cull_back, labels, invz)
 
 
 @njit(cache=True, nogil=True, fastmath=True)
@@ -208,21 +243,42 @@ def render_view(vertices, vertex_part, faces, face_label, T_cam_part, K, width, 
     """
     V = vertices.shape[0]
     p = np.empty((V, 3))
+    uvw = np.empty((V, 3))  # projected u, v and 1/z of vertices in front of the near plane
+    xy = np.empty((V, 2), np.int64)  # snapped u, v
+    ok = np.empty(V, np.bool_)  # in front of the near plane and within MAX_SCREEN_COORD
+    fx, s, ppx, fy, ppy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
     for i in range(V):
         T = T_cam_part[vertex_part[i]]
         x, y, z = vertices[i, 0], vertices[i, 1], vertices[i, 2]
         for r in range(3):
             p[i, r] = T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3]
+        ok[i] = False
+        if p[i, 2] >= near:
+            w = 1.0 / p[i, 2]
+            u = (fx * p[i, 0] + s * p[i, 1]) * w + ppx
+            v = fy * p[i, 1] * w + ppy
+            uvw[i, 0], uvw[i, 1], uvw[i, 2] = u, v, w
+            if abs(u) <= MAX_SCREEN_COORD and abs(v) <= MAX_SCREEN_COORD:
+                ok[i] = True
+                xy[i, 0] = _snap(u)
+                xy[i, 1] = _snap(v)
     labels = np.zeros((height, width), np.uint8)
-    invz = np.zeros((height, width), np.float32)
-    for f in range(faces.shape[0]):
-        _clip_draw(p, faces[f, 0], faces[f, 1], faces[f, 2], near, K, face_label[f],
-                   cull_back, labels, invz)
+    # the depth image holds 1/z while drawing (larger is nearer, 0 background)
     depth = np.zeros((height, width), np.float32)
-    for iy in range(height):
-        for ix in range(width):
-            if invz[iy, ix] > 0:
-                depth[iy, ix] = np.float32(1.0) / invz[iy, ix]
+    for f in range(faces.shape[0]):
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        if ok[a] and ok[b] and ok[c]:
+            _draw_triangle(xy[a, 0], xy[a, 1], uvw[a, 0], uvw[a, 1], uvw[a, 2],
+                           xy[b, 0], xy[b, 1], uvw[b, 0], uvw[b, 1], uvw[b, 2],
+                           xy[c, 0], xy[c, 1], uvw[c, 0], uvw[c, 1], uvw[c, 2],
+                           face_label[f], cull_back, labels, depth)
+        else:
+            _clip_draw(p, a, b, c, near, K, face_label[f], cull_back, labels, depth)
+    # 1/z -> z (a branch-free loop the compiler vectorises)
+    flat = depth.reshape(-1)
+    for i in range(flat.shape[0]):
+        d = flat[i]
+        flat[i] = np.float32(1.0) / d if d > 0 else np.float32(0.0)
     return labels, depth
 
 
