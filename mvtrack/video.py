@@ -408,6 +408,10 @@ class VideoSink:
             sizes = [c.size for c in rig.cameras]
         else:
             raise VideoError(f"unknown rig layout kind {kind!r}")
+        for path, (w, h) in zip(self.paths, sizes):
+            if w % 2 or h % 2:
+                raise VideoError(f"{path}: cannot write frames of odd size {_size_str(w, h)} "
+                                 f"(OpenCV's FFmpeg writer would crop them to even)")
         fourcc = cv2.VideoWriter_fourcc(*fourcc_of(codec))
         self._tmps: list[str] = []
         self._writers = []

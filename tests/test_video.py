@@ -184,6 +184,15 @@ def test_sink_bad_codec(tmp_path):
     assert os.listdir(tmp_path) == []
 
 
+def test_sink_odd_size(tmp_path):
+    rig = make_rig("separate", n=1, size=(49, 32))
+    path = str(tmp_path / "odd.avi")
+    with pytest.raises(VideoError) as e:
+        VideoSink(rig, path)
+    assert str(e.value) == f"{path}: cannot write frames of odd size 49x32 (OpenCV's FFmpeg writer would crop them to even)"
+    assert os.listdir(tmp_path) == []
+
+
 # ---- errors ------------------------------------------------------------------------------
 def test_wrong_size(tmp_path):
     rig = make_rig()
