@@ -1,0 +1,917 @@
+"""Automatic fitting of the body model to the silhouettes of all views (fit-init).
+
+The paper fits its model to the first frame by hand (section 2.4, Fig. 10);
+this module makes a rough guess exact. The cost is a two-sided, smooth
+silhouette distance evaluated with the region renderer:
+
+- *outline* term: every pixel on the outline of the rendered model (a model
+  pixel next to background) is back-projected with the rendered depth onto its
+  part; the residual is the foreground's signed distance field at its
+  projection, ``sdf(u) + 1/2`` (an outline pixel centre lies half a pixel inside
+  the silhouette boundary), so the model outline is pulled onto the foreground
+  boundary;
+- *coverage* term: every foreground pixel the model does not cover gives a
+  residual equal to its distance to the nearest model pixel, whose 3D point is
+  moved towards it;
+- *edge* term (optional): the model's internal occluding contours (a nearer part
+  over a farther one) against the distance transform of the image edges.
+
+All motion parameters of the body (the paper's motion vector, 6 + 3 x 11 for
+the default body) are refined by Levenberg-Marquardt on these residuals with
+the analytic point Jacobian (eq. 8) chained with the projection Jacobian, and
+Cauchy weights. Per (view, part) group weights make the fit robust to one view
+where a part is hidden: a group whose typical residual is far above that of
+the same part in the other views is down-weighted. The fit runs coarse to fine
+on an image pyramid, and at the coarsest level the torso (root and the root's
+branching children) before the limbs, then everything.
+
+Optionally the body's overall size and the lengths of paired limbs are fitted
+as well (:func:`scale_body`), for a body model that is only an approximation
+of the subject.
+
+:func:`fit_pose` is the library entry point: it starts from any pose (a user's
+guess, or the tracker's current estimate when it re-fits a key frame). Pure
+array code; the renderer is the only heavy dependency.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from .body import Body
+from .camera import Camera, projection_jacobian
+from .errors import TrackingError
+from .imageops import level_camera
+from .kinematics import Pose, apply_increment, forward_kinematics
+from .silhouette import iou, signed_distance
+
+log = logging.getLogger(__name__)
+
+# ---- tuning constants ---------------------------------------------------------
+#: Pyramid levels used by default, coarsest first (0 = full resolution, k = 1/2^k).
+DEFAULT_LEVELS = (2, 1, 0)
+#: Cauchy scale of the silhouette residuals (pixels of the level being fitted).
+ROBUST_SCALE_PX = 1.5
+#: Cauchy scale of the edge residuals (level pixels).
+EDGE_SCALE_PX = 1.5
+#: At most this many outline / coverage pixels per view and evaluation (strided).
+MAX_OUTLINE_PER_VIEW = 2500
+MAX_COVERAGE_PER_VIEW = 2500
+#: A (view, part) group whose median |residual| exceeds this many times the
+#: median of the same part over the views is down-weighted (quadratically).
+GROUP_OUTLIER_RATIO = 3.0
+#: Groups with fewer residuals than this keep weight 1 (too few to judge).
+GROUP_MIN_COUNT = 6
+#: Levenberg-Marquardt damping: initial value, factors on reject / accept, give-up value.
+LM_MU_INIT = 1e-2
+LM_MU_UP = 8.0
+LM_MU_DOWN = 0.3
+LM_MU_MAX = 1e6
+#: Absolute damping added to the Marquardt diagonal, relative to its largest entry
+#: (keeps unobservable dofs, e.g. the twist of a cylinder, where they are).
+LM_ABS_DAMPING = 1e-6
+#: A stage stops when an accepted step lowers the cost by less than this fraction.
+REL_COST_TOL = 2e-3
+#: Largest rotation (rad) and translation (m) of any dof in one step.
+MAX_ROT_STEP = 0.3
+MAX_TRANS_STEP = 0.15
+#: Gaussian smoothing (px) of the signed distance field before its gradient.
+SDF_SMOOTH_SIGMA = 0.7
+#: Canny thresholds (grey levels) of the optional edge term.
+CANNY_LOW, CANNY_HIGH = 40, 120
+#: Depth jump (m) that makes a label boundary an occluding contour (edge term).
+DEPTH_JUMP = 0.03
+#: Prior weight on log scale factors of the body (per unit of cost, at full resolution).
+BODY_PRIOR_WEIGHT = 50.0
+#: Prior on every non-root joint's rotation away from rest, ``JOINT_PRIOR / 2 *
+#: sum(c_k w_k^2)`` for the local rotation vector ``w`` (rad), in units of the
+#: full-resolution silhouette cost (divided by 4 per pyramid level). It only
+#: decides what the silhouettes cannot see: the twist of nearly round parts,
+#: which the factor on the z (long) axis makes stiffer.
+JOINT_PRIOR = 10.0
+TWIST_PRIOR_FACTOR = 4.0
+#: Largest change of a log scale factor of the body in one step.
+MAX_BODY_STEP = 0.05
+#: Random candidates per limb chain and round of the ``search`` stage, and the
+#: standard deviation (rad) of their rotation about each axis of each joint.
+SEARCH_CANDIDATES = 40
+SEARCH_SIGMA = 0.5
+#: Iterations per stage, by name.
+DEFAULT_ITERATIONS = {"torso": 10, "limbs": 10, "all": 12, "body": 12, "search": 1}
+#: Stages run at each level by default (coarsest level first).
+DEFAULT_SCHEDULE = (("torso", "limbs", "all"), ("search", "all"), ("search", "all"))
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """What :func:`fit_pose` does.
+
+    Attributes:
+        levels: pyramid levels, coarsest first (0 = full size, 1 = half, ...).
+        schedule: stages per level (same length as ``levels``); a stage is
+            ``torso`` (root and trunk), ``limbs`` (everything else, trunk held),
+            ``all``, ``body`` (all pose dofs plus the body's scale factors), or
+            ``search`` (random search over each limb's joints scored by the
+            silhouette XOR; its "iterations" are rounds over the limbs).
+        iterations: maximum accepted LM steps per stage name.
+        outline_weight, coverage_weight, edge_weight: weights of the terms
+            (edge 0 = off; it needs the views).
+        robust_scale_px: Cauchy scale of silhouette residuals (level pixels); a
+            number, or one per level.
+        group_weights: down-weight (view, part) groups that disagree with the
+            other views (robust to a part hidden in one view).
+        fit_body: also fit the overall size and paired limb lengths (adds a
+            ``body`` stage at the two finest levels unless the schedule has one).
+        torso: part names of the trunk (None: the root and its children that
+            have more than one child).
+        seed: seed of the random limb search (stage ``search``).
+        joint_prior: weight of the prior towards the rest angles (0 = off),
+            see :data:`JOINT_PRIOR`.
+    """
+
+    levels: tuple[int, ...] = DEFAULT_LEVELS
+    schedule: tuple[tuple[str, ...], ...] = DEFAULT_SCHEDULE
+    iterations: dict = field(default_factory=lambda: dict(DEFAULT_ITERATIONS))
+    outline_weight: float = 1.0
+    coverage_weight: float = 1.0
+    edge_weight: float = 0.0
+    robust_scale_px: float | tuple[float, ...] = ROBUST_SCALE_PX
+    group_weights: bool = True
+    fit_body: bool = False
+    torso: tuple[str, ...] | None = None
+    seed: int = 0
+    joint_prior: float = JOINT_PRIOR
+
+    def replace(self, **kw) -> "FitOptions":
+        return replace(self, **kw)
+
+
+@dataclass
+class StageLog:
+    level: int
+    stage: str
+    iterations: int
+    evaluations: int
+    cost_start: float
+    cost_end: float
+
+
+@dataclass
+class FitResult:
+    """Outcome of :func:`fit_pose`.
+
+    Attributes:
+        pose: the fitted pose (of ``body``).
+        T_world_part: (P, 4, 4) its part transforms.
+        body: the body the pose belongs to (the fitted one with ``fit_body``).
+        iou_before, iou_after: (C,) silhouette IoU per view at full resolution.
+        labels_before, labels_after: per view (H, W) uint8 region images.
+        body_factors: fitted scale factors (``scale`` and one per limb group),
+            empty without ``fit_body``.
+        stages: per-stage log; ``evaluations`` counts renders of all views.
+        seconds: wall time of the fit.
+    """
+
+    pose: Pose
+    T_world_part: np.ndarray
+    body: Body
+    iou_before: np.ndarray
+    iou_after: np.ndarray
+    labels_before: list
+    labels_after: list
+    body_factors: dict
+    stages: list
+    seconds: float
+
+    @property
+    def evaluations(self) -> int:
+        return int(sum(s.evaluations for s in self.stages))
+
+
+# ---------------------------------------------------------------------------
+# body scaling
+
+
+def limb_groups(body: Body) -> dict[str, list[int]]:
+    """Paired limb segments whose lengths are fitted: stem -> part indices.
+
+    A group is every pair ``<stem>_l`` / ``<stem>_r`` (``upper_arm``, ``forearm``,
+    ``thigh``, ``shin`` for the default body).
+    """
+    groups: dict[str, list[int]] = {}
+    for j, name in enumerate(body.names):
+        for suf in ("_l", "_r"):
+            if name.endswith(suf):
+                groups.setdefault(name[: -len(suf)], []).append(j)
+    return {k: v for k, v in groups.items() if len(v) == 2}
+
+
+def scale_body(body: Body, scale: float = 1.0, lengths: dict[str, float] | None = None) -> Body:
+    """A body ``scale`` times larger with the listed limb groups' lengths scaled.
+
+    A length factor ``f`` of a group stretches each of its parts' meshes and
+    markers along the part's z axis (the limb axis at rest) and scales the
+    joint offsets of its children by ``f``. The root's rest position is kept
+    (the pose carries the root position).
+    """
+    lengths = lengths or {}
+    groups = limb_groups(body)
+    unknown = set(lengths) - set(groups)
+    if unknown:
+        raise ValueError(f"unknown limb groups {sorted(unknown)} (have {sorted(groups)})")
+    factor = np.ones(len(body.parts))
+    for g, f in lengths.items():
+        factor[groups[g]] = f
+    parts = []
+    par = body.parent_index
+    for j, p in enumerate(body.parts):
+        zs = np.array([1.0, 1.0, factor[j]])
+        joint = np.asarray(p.joint, float).copy()
+        if par[j] >= 0:
+            joint = joint * factor[par[j]] * scale
+        parts.append(replace(p, joint=joint, vertices=p.vertices * zs * scale,
+                             markers={k: (np.asarray(v, float) * zs * scale).tolist() for k, v in p.markers.items()},
+                             shape=None))
+    return Body(body.name, tuple(parts))
+
+
+# ---------------------------------------------------------------------------
+# per-level data
+
+
+_CROSS = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
+
+
+@dataclass
+class _LevelView:
+    camera: Camera
+    fg: np.ndarray         # (h, w) bool
+    sdf: np.ndarray        # (h, w) float32, smoothed
+    sdf_gx: np.ndarray
+    sdf_gy: np.ndarray
+    edge_dt: np.ndarray | None = None
+    edge_gx: np.ndarray | None = None
+    edge_gy: np.ndarray | None = None
+
+
+def downscale_mask(mask: np.ndarray, level: int) -> np.ndarray:
+    """(H, W) bool -> (H >> level, W >> level) bool by area averaging (>= 1/2 covered)."""
+    m = np.asarray(mask, np.float32)
+    for _ in range(level):
+        h, w = m.shape
+        m = cv2.resize(m[: h - h % 2, : w - w % 2], (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    return m >= 0.5
+
+
+def _downscale_grey(image: np.ndarray, level: int) -> np.ndarray:
+    g = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    g = np.asarray(g, np.float32)
+    for _ in range(level):
+        h, w = g.shape
+        g = cv2.resize(g[: h - h % 2, : w - w % 2], (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    return g
+
+
+def _smooth_gradients(field_: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    f = cv2.GaussianBlur(field_, (0, 0), SDF_SMOOTH_SIGMA) if SDF_SMOOTH_SIGMA > 0 else field_
+    gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE)
+    gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE)
+    return f, gx, gy
+
+
+def _level_views(cameras: Sequence[Camera], masks: Sequence[np.ndarray], level: int,
+                 views: Sequence[np.ndarray] | None, with_edges: bool) -> list[_LevelView]:
+    out = []
+    for i, (cam, m) in enumerate(zip(cameras, masks)):
+        lc = level_camera(cam, level)
+        fg = downscale_mask(m, level)
+        sdf, gx, gy = _smooth_gradients(signed_distance(fg))
+        lv = _LevelView(lc, fg, sdf, gx, gy)
+        if with_edges and views is not None:
+            grey = np.clip(_downscale_grey(views[i], level), 0, 255).astype(np.uint8)
+            edges = cv2.Canny(grey, CANNY_LOW, CANNY_HIGH)
+            dt = cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+            lv.edge_dt, lv.edge_gx, lv.edge_gy = _smooth_gradients(dt.astype(np.float32))
+        out.append(lv)
+    return out
+
+
+# ---------------------------------------------------------------------------
+# residuals and Jacobian rows
+
+
+@dataclass
+class _Terms:
+    """Residuals of one evaluation (all views stacked); N residuals."""
+
+    r: np.ndarray          # (N,) residual (level px)
+    w: np.ndarray          # (N,) term weight x sampling weight
+    group: np.ndarray      # (N,) view * P + part
+    part: np.ndarray       # (N,) part index of the 3D point
+    p_world: np.ndarray    # (N, 3) the 3D point the residual moves with
+    g_world: np.ndarray    # (N, 3) d r / d p_world
+    scale: np.ndarray      # (N,) Cauchy scale of each residual
+    masks: list            # per view (h, w) bool model silhouette
+    labels: list           # per view (h, w) uint8
+
+
+def _stride_sample(n: int, cap: int) -> tuple[np.ndarray, float]:
+    if n <= cap:
+        return np.arange(n), 1.0
+    idx = np.linspace(0, n - 1, cap).round().astype(np.int64)
+    return idx, n / cap
+
+
+def _points_from_pixels(cam: Camera, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel centres with depths -> (p_cam (N, 3), p_world (N, 3)) (pinhole)."""
+    K = cam.K
+    y = (v - K[1, 2]) / K[1, 1]
+    x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    p_cam = np.stack([x * z, y * z, z], axis=1)
+    return p_cam, cam.cam_to_world(p_cam)
+
+
+def _world_gradient(cam: Camera, p_cam: np.ndarray, g_img: np.ndarray) -> np.ndarray:
+    """(N, 2) image-space gradient -> (N, 3) gradient w.r.t. the world point."""
+    J = projection_jacobian(cam.K, np.zeros(5), p_cam)     # (N, 2, 3)
+    g_cam = np.einsum("ni,nij->nj", g_img, J)
+    return g_cam @ cam.R_world_cam.T
+
+
+def _view_terms(i: int, lv: _LevelView, labels: np.ndarray, depth: np.ndarray, n_parts: int,
+                options: FitOptions, use_edges: bool, scale_px: float) -> dict[str, np.ndarray]:
+    """Residuals of one view (see the module docstring)."""
+    cam = lv.camera
+    h, w = labels.shape
+    model = labels > 0
+    # outline: model pixels with a 4-neighbour in the background, image border excluded
+    er = cv2.erode(model.astype(np.uint8), _CROSS, borderType=cv2.BORDER_REPLICATE)
+    outline = model & (er == 0)
+    outline[0, :] = outline[-1, :] = False
+    outline[:, 0] = outline[:, -1] = False
+    chunks = []
+    vv, uu = np.nonzero(outline)
+    if len(uu) and options.outline_weight > 0:
+        idx, sw = _stride_sample(len(uu), MAX_OUTLINE_PER_VIEW)
+        vv, uu = vv[idx], uu[idx]
+        part = labels[vv, uu].astype(np.int64) - 1
+        p_cam, p_world = _points_from_pixels(cam, uu.astype(float), vv.astype(float), depth[vv, uu].astype(float))
+        r = lv.sdf[vv, uu].astype(float) + 0.5
+        g = np.stack([lv.sdf_gx[vv, uu], lv.sdf_gy[vv, uu]], 1).astype(float)
+        chunks.append((r, np.full(len(r), options.outline_weight * sw), part, p_world,
+                       _world_gradient(cam, p_cam, g), np.full(len(r), scale_px)))
+    # coverage: foreground pixels outside the model, pulled by their nearest model pixel
+    unc = lv.fg & ~model
+    qv, qu = np.nonzero(unc)
+    if len(qu) and model.any() and options.coverage_weight > 0:
+        idx, sw = _stride_sample(len(qu), MAX_COVERAGE_PER_VIEW)
+        qv, qu = qv[idx], qu[idx]
+        _, lab = cv2.distanceTransformWithLabels((~model).astype(np.uint8), cv2.DIST_L2, 5,
+                                                 labelType=cv2.DIST_LABEL_PIXEL)
+        mv, mu = np.nonzero(model)           # raster order = label order
+        k = lab[qv, qu].astype(np.int64) - 1
+        mv, mu = mv[k], mu[k]
+        d = np.stack([qu - mu, qv - mv], 1).astype(float)
+        dist = np.linalg.norm(d, axis=1)
+        n = d / np.maximum(dist, 1e-9)[:, None]
+        part = labels[mv, mu].astype(np.int64) - 1
+        p_cam, p_world = _points_from_pixels(cam, mu.astype(float), mv.astype(float), depth[mv, mu].astype(float))
+        chunks.append((dist, np.full(len(dist), options.coverage_weight * sw), part, p_world,
+                       _world_gradient(cam, p_cam, -n), np.full(len(dist), scale_px)))
+    # edges: occluding contours inside the silhouette against image edges
+    if use_edges and lv.edge_dt is not None:
+        lab = labels.astype(np.int32)
+        dep = np.where(model, depth, np.inf)
+        occl = np.zeros_like(model)
+        for dv, du in ((0, 1), (1, 0), (0, -1), (-1, 0)):
+            nb_lab = np.roll(lab, (-dv, -du), axis=(0, 1))
+            nb_dep = np.roll(dep, (-dv, -du), axis=(0, 1))
+            occl |= model & (nb_lab > 0) & (nb_lab != lab) & (nb_dep > depth + DEPTH_JUMP)
+        occl[0, :] = occl[-1, :] = False
+        occl[:, 0] = occl[:, -1] = False
+        ev, eu = np.nonzero(occl)
+        if len(eu):
+            idx, sw = _stride_sample(len(eu), MAX_OUTLINE_PER_VIEW)
+            ev, eu = ev[idx], eu[idx]
+            part = labels[ev, eu].astype(np.int64) - 1
+            p_cam, p_world = _points_from_pixels(cam, eu.astype(float), ev.astype(float), depth[ev, eu].astype(float))
+            r = lv.edge_dt[ev, eu].astype(float)
+            g = np.stack([lv.edge_gx[ev, eu], lv.edge_gy[ev, eu]], 1).astype(float)
+            chunks.append((r, np.full(len(r), options.edge_weight * sw), part, p_world,
+                           _world_gradient(cam, p_cam, g), np.full(len(r), EDGE_SCALE_PX)))
+    if not chunks:
+        return {}
+    r, wt, part, pw, gw, sc = (np.concatenate(c) for c in zip(*chunks))
+    return {"r": r, "w": wt, "part": part, "group": i * n_parts + part, "p_world": pw, "g_world": gw,
+            "scale": sc}
+
+
+def _evaluate(renderer, lviews: list[_LevelView], T: np.ndarray, n_parts: int, options: FitOptions,
+              use_edges: bool, scale_px: float) -> _Terms:
+    keys = ("r", "w", "part", "group", "p_world", "g_world", "scale")
+    acc = {k: [] for k in keys}
+    masks, labels_all = [], []
+    for i, lv in enumerate(lviews):
+        labels, depth = renderer.render(T, i)
+        masks.append(labels > 0)
+        labels_all.append(labels)
+        t = _view_terms(i, lv, labels, depth, n_parts, options, use_edges, scale_px)
+        for k in keys:
+            if t:
+                acc[k].append(t[k])
+    if not acc["r"]:
+        z = np.zeros(0)
+        return _Terms(z, z, z.astype(np.int64), z.astype(np.int64), np.zeros((0, 3)), np.zeros((0, 3)), z,
+                      masks, labels_all)
+    cat = {k: np.concatenate(v) for k, v in acc.items()}
+    return _Terms(cat["r"], cat["w"], cat["group"], cat["part"], cat["p_world"], cat["g_world"],
+                  cat["scale"], masks, labels_all)
+
+
+def _cauchy(r: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cauchy loss ``c^2/2 log(1 + (r/c)^2)`` and its IRLS weight ``1/(1 + (r/c)^2)``."""
+    q = (r / c) ** 2
+    return 0.5 * c * c * np.log1p(q), 1.0 / (1.0 + q)
+
+
+def _group_weights(terms: _Terms, n_views: int, n_parts: int, scale_px: float) -> np.ndarray:
+    """(n_views * n_parts,) weights: 1, or less for a group far off the other views."""
+    G = np.ones(n_views * n_parts)
+    if len(terms.r) == 0:
+        return G
+    a = np.abs(terms.r)
+    order = np.argsort(terms.group, kind="stable")
+    g_sorted = terms.group[order]
+    starts = np.searchsorted(g_sorted, np.arange(n_views * n_parts))
+    ends = np.searchsorted(g_sorted, np.arange(n_views * n_parts), side="right")
+    med = np.full(n_views * n_parts, np.nan)
+    for g in range(n_views * n_parts):
+        if ends[g] - starts[g] >= GROUP_MIN_COUNT:
+            med[g] = np.median(a[order[starts[g]:ends[g]]])
+    med = med.reshape(n_views, n_parts)
+    for j in range(n_parts):
+        col = med[:, j]
+        ok = np.isfinite(col)
+        if ok.sum() < 3:
+            continue
+        ref = max(float(np.median(col[ok])), scale_px)
+        for c in np.flatnonzero(ok):
+            if col[c] > GROUP_OUTLIER_RATIO * ref:
+                G[c * n_parts + j] = (GROUP_OUTLIER_RATIO * ref / col[c]) ** 2
+    return G
+
+
+def _cost(terms: _Terms, G: np.ndarray) -> float:
+    if len(terms.r) == 0:
+        return 0.0
+    rho, _ = _cauchy(terms.r, terms.scale)
+    return float(np.sum(terms.w * G[terms.group] * rho))
+
+
+class _Kinematics:
+    """Column geometry for the point Jacobian of many points at once."""
+
+    def __init__(self, body: Body):
+        lay = body.layout
+        self.n = lay.n
+        self.col_part, self.col_code = lay.column_arrays()
+        P = len(body.parts)
+        self.chain_mask = np.zeros((P, lay.n), bool)
+        for j in range(P):
+            self.chain_mask[j, lay.chain_columns(j)] = True
+
+    def rows(self, T: np.ndarray, part: np.ndarray, p_world: np.ndarray, g_world: np.ndarray) -> np.ndarray:
+        """(N, n) d r / d delta given d r / d p_world (N, 3) (the paper's eq. 8 chained)."""
+        Rk = T[self.col_part, :3, :3]                                   # (n, 3, 3)
+        ok = T[self.col_part, :3, 3]                                    # (n, 3)
+        is_rot = self.col_code >= 3
+        axis = Rk[np.arange(self.n), :, self.col_code % 3]              # (n, 3)
+        # translation columns: dp = axis; rotation columns: dp = axis x (p - o), and
+        # g . (a x (p - o)) = a . (p x g) - g . (a x o)
+        rot = np.cross(p_world, g_world) @ axis.T - g_world @ np.cross(axis, ok).T
+        rows = np.where(is_rot[None, :], rot, g_world @ axis.T)
+        return rows * self.chain_mask[part]
+
+
+def _shape_rows(body: Body, T: np.ndarray, groups: list[list[int]], part: np.ndarray,
+                p_world: np.ndarray, g_world: np.ndarray) -> np.ndarray:
+    """(N, 1 + G) d r / d (log scale, log length factors) for points fixed on their parts.
+
+    Scaling the body by ``s`` about its root moves a point by ``(p - t_root) d log s``;
+    a length factor of group ``G`` moves it along every joint offset in its chain
+    whose parent is in ``G``, and along the part's own z axis if the part is in ``G``.
+    """
+    P = len(body.parts)
+    root = int(np.flatnonzero(body.parent_index < 0)[0])
+    out = np.empty((len(part), 1 + len(groups)))
+    out[:, 0] = np.einsum("nd,nd->n", g_world, p_world - T[root, :3, 3])
+    par = body.parent_index
+    off = body.joint_offsets
+    zax = T[part, :3, 2]                                                 # (N, 3)
+    pz = np.einsum("nd,nd->n", zax, p_world - T[part, :3, 3])
+    for gi, members in enumerate(groups):
+        inG = np.zeros(P, bool)
+        inG[members] = True
+        V = np.zeros((P, 3))
+        for k in range(P):
+            for a in body.ancestors[k]:
+                if par[a] >= 0 and inG[par[a]]:
+                    V[k] += T[par[a], :3, :3] @ off[a]
+        d = V[part] + np.where(inG[part], pz, 0.0)[:, None] * zax
+        out[:, 1 + gi] = np.einsum("nd,nd->n", g_world, d)
+    return out
+
+
+def _inv_right_jacobian(w: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector -> (3, 3) ``d log(exp(w) exp(d)) / d d`` at ``d = 0``."""
+    from .rotations import skew
+
+    th = float(np.linalg.norm(w))
+    K = skew(w)
+    if th < 1e-6:
+        return np.eye(3) + 0.5 * K + K @ K / 12.0
+    c = 1.0 / th**2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th)) if th < np.pi - 1e-6 else 1.0 / th**2
+    return np.eye(3) + 0.5 * K + c * (K @ K)
+
+
+def joint_prior(body: Body, pose: Pose, twist_factor: float = TWIST_PRIOR_FACTOR
+                ) -> tuple[float, np.ndarray, np.ndarray]:
+    """Prior ``1/2 sum_j sum_k c_k w_jk^2`` on the local rotation vectors of non-root parts.
+
+    ``c = (1, 1, twist_factor)``. Returns the cost, its gradient (n,) and its
+    Gauss-Newton Hessian (n, n) with respect to the motion vector.
+    """
+    from .body import DOF_NAMES
+    from .rotations import log_so3
+
+    lay = body.layout
+    c = np.array([1.0, 1.0, twist_factor])
+    cost = 0.0
+    g = np.zeros(lay.n)
+    H = np.zeros((lay.n, lay.n))
+    for j, part in enumerate(body.parts):
+        if body.parent_index[j] < 0:
+            continue
+        w = log_so3(pose.R_local[j])
+        cost += 0.5 * float(np.sum(c * w * w))
+        sl = lay.part_slice(j)
+        if sl.stop == sl.start:
+            continue
+        axes = [DOF_NAMES.index(d) - 3 for d in part.dof]
+        J = _inv_right_jacobian(w)[:, axes]          # (3, k)
+        g[sl] = J.T @ (c * w)
+        H[sl, sl] = J.T @ (c[:, None] * J)
+    return cost, g, H
+
+
+def default_torso(body: Body) -> tuple[str, ...]:
+    """The root and those of its children that branch (abdomen, chest, waist by default)."""
+    par = body.parent_index
+    root = int(np.flatnonzero(par < 0)[0])
+    kids = [j for j in range(len(body.parts)) if par[j] == root]
+    branching = [j for j in kids if np.count_nonzero(par == j) > 1]
+    return tuple(body.names[j] for j in [root] + branching)
+
+
+# ---------------------------------------------------------------------------
+# the fit
+
+
+def _make_renderer(body: Body, cameras: Sequence[Camera], cull_back: bool | None = None):
+    from .render import Renderer
+
+    return Renderer(body, cameras, backend="numba", cull_back=cull_back)
+
+
+def _check_inputs(cameras: Sequence[Camera], masks: Sequence[np.ndarray], views) -> None:
+    if len(masks) != len(cameras):
+        raise ValueError(f"{len(masks)} masks for {len(cameras)} cameras")
+    if views is not None and len(views) != len(cameras):
+        raise ValueError(f"{len(views)} views for {len(cameras)} cameras")
+    for c, m in zip(cameras, masks):
+        if np.shape(m) != (c.height, c.width):
+            raise ValueError(f"camera {c.name}: mask {np.shape(m)} does not match {c.width}x{c.height}")
+        if c.has_distortion:
+            raise ValueError(f"camera {c.name} has distortion: undistort the views and pass pinhole cameras")
+    if not any(np.any(m) for m in masks):
+        raise TrackingError("no foreground in any view: nothing to fit")
+
+
+def _subset(t: _Terms, sel: np.ndarray) -> _Terms:
+    if sel.all():
+        return t
+    return _Terms(t.r[sel], t.w[sel], t.group[sel], t.part[sel], t.p_world[sel], t.g_world[sel],
+                  t.scale[sel], t.masks, t.labels)
+
+
+class _Fitter:
+    """State of one fit: pose, body (and its scale factors), options."""
+
+    def __init__(self, cameras, body, masks, views, pose, options):
+        self.cameras = list(cameras)
+        self.masks = [np.asarray(m, bool) for m in masks]
+        self.views = views
+        self.options = options
+        self.body0 = body
+        self.body = body
+        self.pose = pose.copy()
+        self.kin = _Kinematics(body)
+        self.P = len(body.parts)
+        named = limb_groups(body)
+        self.group_names = list(named)
+        self.groups = [named[k] for k in self.group_names]
+        self.log_factors = np.zeros(1 + len(self.groups))   # log scale, log lengths (cumulative)
+        torso_names = options.torso if options.torso is not None else default_torso(body)
+        for n in torso_names:
+            if n not in body.index:
+                raise ValueError(f"torso part {n!r} not in the body")
+        self.torso = np.zeros(self.P, bool)
+        self.torso[[body.index[n] for n in torso_names]] = True
+        self.cull_back = _make_renderer(body, self.cameras[:1]).cull_back
+        self.stages: list[StageLog] = []
+        self.rng = np.random.default_rng(options.seed)
+        lay = body.layout
+        self.col_part = np.array([j for j, _ in lay.columns], np.int64)
+        self.is_rot = np.array([d.startswith("r") for _, d in lay.columns])
+
+    def current_factors(self) -> tuple[float, dict[str, float]]:
+        f = np.exp(self.log_factors)
+        return float(f[0]), {k: float(v) for k, v in zip(self.group_names, f[1:])}
+
+    def body_for(self, log_factors: np.ndarray) -> Body:
+        f = np.exp(log_factors)
+        return scale_body(self.body0, float(f[0]), {k: float(v) for k, v in zip(self.group_names, f[1:])})
+
+    def _columns(self, stage: str) -> np.ndarray:
+        if stage == "torso":
+            return self.torso[self.col_part]
+        if stage == "limbs":
+            return ~self.torso[self.col_part]
+        if stage in ("all", "body"):
+            return np.ones(self.kin.n, bool)
+        raise ValueError(f"unknown stage {stage!r}")
+
+    def limb_chains(self) -> list[list[int]]:
+        """Each limb as the chain from its first part outside the trunk to its leaf."""
+        par = self.body.parent_index
+        P = self.P
+        leaves = [j for j in range(P) if not np.any(par == j) and not self.torso[j]]
+        chains = []
+        for leaf in leaves:
+            chain = [a for a in self.body.ancestors[leaf] if not self.torso[a]]
+            if chain:
+                chains.append(chain)
+        return chains
+
+    def search_limbs(self, level: int, lviews: list[_LevelView], rounds: int, rng: np.random.Generator) -> None:
+        """Random search over each limb's joint angles, scored by silhouette XOR.
+
+        Escapes the local minima of the smooth cost where a limb lies inside the
+        trunk's silhouette or on the wrong side of another limb.
+        """
+        lcams = [lv.camera for lv in lviews]
+        renderer = _make_renderer(self.body, lcams, self.cull_back)
+        lay = self.body.layout
+
+        def score(pose):
+            T = forward_kinematics(self.body, pose)
+            return sum(int(np.count_nonzero((renderer.render(T, i)[0] > 0) ^ lv.fg)) for i, lv in enumerate(lviews))
+
+        best = score(self.pose)
+        start = best
+        n_eval = 1
+        for _ in range(rounds):
+            for chain in self.limb_chains():
+                cols = np.concatenate([np.arange(lay.part_slice(j).start, lay.part_slice(j).stop) for j in chain])
+                cols = cols[self.is_rot[cols]]
+                if len(cols) == 0:
+                    continue
+                for _k in range(SEARCH_CANDIDATES):
+                    delta = np.zeros(self.kin.n)
+                    delta[cols] = rng.normal(0.0, SEARCH_SIGMA, len(cols))
+                    cand = apply_increment(self.body, self.pose, delta)
+                    s = score(cand)
+                    n_eval += 1
+                    if s < best:
+                        best, self.pose = s, cand
+        self.stages.append(StageLog(level, "search", rounds, n_eval, float(start), float(best)))
+        log.debug("fit-init: level %d search %d renders xor %d -> %d px", level, n_eval, start, best)
+
+    def run_stage(self, level: int, lviews: list[_LevelView], stage: str, max_iter: int,
+                  scale_px: float) -> None:
+        """Levenberg-Marquardt on one stage's dofs; every trial step re-renders all views."""
+        opt = self.options
+        if stage == "search":
+            self.search_limbs(level, lviews, max_iter, self.rng)
+            return
+        with_body = stage == "body"
+        cols = self._columns(stage)
+        nc = int(cols.sum())
+        if nc == 0 and not with_body:
+            return
+        use_edges = opt.edge_weight > 0 and self.views is not None
+        lcams = [lv.camera for lv in lviews]
+        renderer = _make_renderer(self.body, lcams, self.cull_back)
+        prior_w = BODY_PRIOR_WEIGHT / 4.0**level
+        joint_w = opt.joint_prior / 4.0**level
+        n_groups = len(lviews) * self.P
+
+        def evaluate(pose, body, rend):
+            T = forward_kinematics(body, pose)
+            terms = _evaluate(rend, lviews, T, self.P, opt, use_edges, scale_px)
+            if stage == "torso":
+                terms = _subset(terms, self.torso[terms.part])
+            return T, terms
+
+        def weights(terms):
+            if not opt.group_weights:
+                return np.ones(n_groups)
+            return _group_weights(terms, len(lviews), self.P, scale_px)
+
+        def total_cost(terms, G, logf, pose):
+            c = _cost(terms, G)
+            if joint_w > 0:
+                c += joint_w * joint_prior(self.body, pose)[0]
+            if with_body:
+                c += prior_w * float(np.sum(logf ** 2))
+            return c
+
+        T, terms = evaluate(self.pose, self.body, renderer)
+        if len(terms.r) == 0:
+            raise TrackingError("the model projects into no view: the guess is too far off")
+        G = weights(terms)
+        cost = total_cost(terms, G, self.log_factors, self.pose)
+        entry = StageLog(level, stage, 0, 1, cost, cost)
+        mu = LM_MU_INIT
+        while entry.iterations < max_iter:
+            rows = self.kin.rows(T, terms.part, terms.p_world, terms.g_world)[:, cols]
+            if with_body:
+                rows = np.concatenate([rows, _shape_rows(self.body, T, self.groups, terms.part,
+                                                         terms.p_world, terms.g_world)], axis=1)
+            _, irls = _cauchy(terms.r, terms.scale)
+            W = terms.w * G[terms.group] * irls
+            A = (rows * W[:, None]).T @ rows
+            b = rows.T @ (W * terms.r)
+            if joint_w > 0:
+                _, gp, Hp = joint_prior(self.body, self.pose)
+                A[:nc, :nc] += joint_w * Hp[np.ix_(cols, cols)]
+                b[:nc] += joint_w * gp[cols]
+            if with_body:   # prior prior_w * |log f|^2 (gradient 2 prior_w log f, Gauss-Newton 2 prior_w)
+                A[nc:, nc:] += 2.0 * prior_w * np.eye(len(self.log_factors))
+                b[nc:] += 2.0 * prior_w * self.log_factors
+            diag = np.diag(A).copy()
+            eps = LM_ABS_DAMPING * max(float(diag.max()), 1e-12)
+            accepted = False
+            rel = 0.0
+            while mu < LM_MU_MAX:
+                try:
+                    step = -np.linalg.solve(A + np.diag(mu * (diag + eps) + eps), b)
+                except np.linalg.LinAlgError:
+                    mu *= LM_MU_UP
+                    continue
+                step = self._clamp(step, cols, nc)
+                delta = np.zeros(self.kin.n)
+                delta[cols] = step[:nc]
+                logf = self.log_factors + step[nc:] if with_body else self.log_factors
+                body_t = self.body_for(logf) if with_body else self.body
+                rend_t = _make_renderer(body_t, lcams, self.cull_back) if with_body else renderer
+                pose_t = apply_increment(self.body, self.pose, delta)
+                T_t, terms_t = evaluate(pose_t, body_t, rend_t)
+                entry.evaluations += 1
+                cost_t = total_cost(terms_t, G, logf, pose_t) if len(terms_t.r) else np.inf
+                if cost_t < cost:
+                    rel = (cost - cost_t) / max(cost, 1e-12)
+                    self.pose, self.body, T, terms, renderer = pose_t, body_t, T_t, terms_t, rend_t
+                    self.log_factors = logf
+                    G = weights(terms)
+                    cost = total_cost(terms, G, self.log_factors, self.pose)
+                    mu = max(mu * LM_MU_DOWN, 1e-8)
+                    accepted = True
+                    entry.iterations += 1
+                    break
+                mu *= LM_MU_UP
+            if not accepted or rel < REL_COST_TOL:
+                break
+        entry.cost_end = cost
+        self.stages.append(entry)
+        log.debug("fit-init: level %d %-5s %2d steps %2d renders cost %.4g -> %.4g", level, stage,
+                  entry.iterations, entry.evaluations, entry.cost_start, cost)
+
+    def _clamp(self, step: np.ndarray, cols: np.ndarray, nc: int) -> np.ndarray:
+        """Scale the step so no dof moves more than MAX_*_STEP."""
+        rot = self.is_rot[cols]
+        s = 1.0
+        if np.any(rot):
+            s = min(s, MAX_ROT_STEP / max(float(np.abs(step[:nc][rot]).max()), 1e-12))
+        if np.any(~rot):
+            s = min(s, MAX_TRANS_STEP / max(float(np.abs(step[:nc][~rot]).max()), 1e-12))
+        if len(step) > nc:
+            s = min(s, MAX_BODY_STEP / max(float(np.abs(step[nc:]).max()), 1e-12))
+        return step * s
+
+
+def render_labels(body: Body, cameras: Sequence[Camera], pose: Pose) -> list[np.ndarray]:
+    """Region images (H, W) uint8 of ``pose`` in every camera."""
+    rend = _make_renderer(body, cameras)
+    T = forward_kinematics(body, pose)
+    return [rend.render(T, i)[0] for i in range(len(cameras))]
+
+
+def silhouette_iou(labels: Sequence[np.ndarray], masks: Sequence[np.ndarray]) -> np.ndarray:
+    """(C,) IoU of each view's model silhouette (labels > 0) with its foreground mask."""
+    return np.array([iou(lab > 0, m) for lab, m in zip(labels, masks)])
+
+
+def fit_pose(cameras: Sequence[Camera], body: Body, masks: Sequence[np.ndarray], init: Pose,
+             options: FitOptions = FitOptions(), views: Sequence[np.ndarray] | None = None) -> FitResult:
+    """Refine ``init`` so that the model's silhouettes match ``masks`` in every view.
+
+    Args:
+        cameras: the rig's cameras, pinhole (views undistorted), full size.
+        body: the body model.
+        masks: per camera (H, W) bool foreground silhouettes.
+        init: the starting pose (a guess, or the tracker's current estimate).
+        options: :class:`FitOptions`.
+        views: per camera (H, W, 3) BGR uint8 undistorted views (edge term only).
+
+    Returns:
+        :class:`FitResult` (pose, IoU per view before and after, ...).
+
+    Raises:
+        TrackingError: no foreground at all, or the model leaves every view.
+    """
+    t0 = time.perf_counter()
+    _check_inputs(cameras, masks, views)
+    if len(options.schedule) != len(options.levels):
+        raise ValueError("options.schedule needs one stage list per level")
+    schedule = [tuple(s) for s in options.schedule]
+    if options.fit_body and not any("body" in s for s in schedule):
+        for k in range(max(0, len(schedule) - 2), len(schedule)):
+            schedule[k] = schedule[k] + ("body",)
+    fitter = _Fitter(cameras, body, masks, views, init, options)
+    labels_before = render_labels(body, cameras, init)
+    scales = np.broadcast_to(np.asarray(options.robust_scale_px, float), (len(options.levels),))
+    for level, stages, scale_px in zip(options.levels, schedule, scales):
+        lviews = _level_views(cameras, fitter.masks, level, views, options.edge_weight > 0)
+        for stage in stages:
+            fitter.run_stage(level, lviews, stage, int(options.iterations.get(stage, DEFAULT_ITERATIONS["all"])),
+                             float(scale_px))
+    labels_after = render_labels(fitter.body, cameras, fitter.pose)
+    s, lengths = fitter.current_factors()
+    factors = {"scale": s, **lengths} if options.fit_body else {}
+    return FitResult(pose=fitter.pose, T_world_part=forward_kinematics(fitter.body, fitter.pose),
+                     body=fitter.body, iou_before=silhouette_iou(labels_before, fitter.masks),
+                     iou_after=silhouette_iou(labels_after, fitter.masks), labels_before=labels_before,
+                     labels_after=labels_after, body_factors=factors, stages=fitter.stages,
+                     seconds=time.perf_counter() - t0)
+
+
+# ---------------------------------------------------------------------------
+# overlays for checking by eye (the paper's Fig. 10)
+
+#: Colour (BGR) of the model outline and of the foreground outline in overlays.
+OUTLINE_BGR = (0, 255, 255)
+FOREGROUND_BGR = (255, 0, 255)
+#: Opacity of the part labels painted over the view.
+LABEL_ALPHA = 0.4
+
+
+def label_palette(n_parts: int) -> np.ndarray:
+    """(n_parts + 1, 3) uint8 BGR colours, index 0 (background) black; fixed hues."""
+    hues = (np.arange(n_parts) * 0.61803398875) % 1.0
+    hsv = np.stack([hues * 179, np.full(n_parts, 200), np.full(n_parts, 255)], 1).astype(np.uint8)
+    bgr = cv2.cvtColor(hsv[None], cv2.COLOR_HSV2BGR)[0]
+    return np.concatenate([np.zeros((1, 3), np.uint8), bgr])
+
+
+def overlay_image(view: np.ndarray, labels: np.ndarray, foreground: np.ndarray | None = None) -> np.ndarray:
+    """The view with the model's part labels blended in, its outline, and the foreground outline.
+
+    Args:
+        view: (H, W, 3) BGR uint8 (or (H, W) grey).
+        labels: (H, W) uint8 region image of the model.
+        foreground: optional (H, W) bool silhouette whose outline is drawn too.
+
+    Returns:
+        (H, W, 3) BGR uint8.
+    """
+    img = view if view.ndim == 3 else cv2.cvtColor(view, cv2.COLOR_GRAY2BGR)
+    out = img.astype(np.float32)
+    pal = label_palette(int(labels.max()) if labels.size else 0).astype(np.float32)
+    m = labels > 0
+    out[m] = (1 - LABEL_ALPHA) * out[m] + LABEL_ALPHA * pal[labels[m]]
+    out = np.clip(out, 0, 255).astype(np.uint8)
+    if foreground is not None:
+        fg = np.asarray(foreground, np.uint8)
+        edge = fg & (cv2.erode(fg, _CROSS) == 0)
+        out[edge.astype(bool)] = FOREGROUND_BGR
+    mm = m.astype(np.uint8)
+    edge = mm & (cv2.erode(mm, _CROSS) == 0)
+    out[edge.astype(bool)] = OUTLINE_BGR
+    return out

@@ -1,0 +1,234 @@
+"""Foreground silhouettes by background subtraction, and their distance fields.
+
+The background of each view is either given (a clip or a frame of the empty
+scene) or the per-pixel temporal median of frames sampled across the video.
+A pixel is foreground when its colour differs from the background by more
+than a robust multiple of the noise, in a colour model that tolerates
+shadows (Horprasert et al.'s brightness / chromaticity split): a pixel that
+is only *darker* by up to :data:`SHADOW_MIN_BRIGHTNESS` with the background's
+chromaticity is a shadow, not foreground. Morphology then removes speckles,
+closes pinholes and drops blobs too small to be a person.
+
+Pure array functions (no video I/O): the CLI reads the frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from .errors import InputError
+
+#: Frames sampled across a video for the temporal-median background.
+MEDIAN_SAMPLES = 25
+#: Noise floor (grey levels, 0..255) so that clean synthetic frames keep a threshold.
+MIN_NOISE = 1.0
+#: For Gaussian noise of std s per channel, the median chromaticity distortion
+#: (2 degrees of freedom, Rayleigh) is s * sqrt(2 ln 2).
+RAYLEIGH_MEDIAN = float(np.sqrt(2.0 * np.log(2.0)))
+#: Consistency factor of the median absolute deviation for a Gaussian.
+MAD_TO_SIGMA = 1.4826
+
+
+@dataclass(frozen=True)
+class SilhouetteOptions:
+    """Tuning of :func:`foreground_mask` (defaults suit 8-bit video).
+
+    Attributes:
+        threshold: foreground when a distortion exceeds this many noise sigmas.
+        min_difference: ... and at least this many grey levels (compression noise).
+        shadow_min_brightness: darkening down to this brightness ratio with
+            unchanged chromaticity counts as shadow (1.0 disables shadows).
+        open_px: opening kernel (px at 240 lines; scaled with the image).
+        close_px: closing kernel (px at 240 lines).
+        min_blob_frac: blobs smaller than this fraction of the image are dropped.
+        min_blob_rel: ... and blobs smaller than this fraction of the largest.
+        hole_frac: holes smaller than this fraction of the image are filled.
+    """
+
+    threshold: float = 4.0
+    min_difference: float = 12.0
+    shadow_min_brightness: float = 0.55
+    open_px: int = 3
+    close_px: int = 3
+    min_blob_frac: float = 0.0008
+    min_blob_rel: float = 0.02
+    hole_frac: float = 0.0006
+
+
+#: Image height the kernel sizes in :class:`SilhouetteOptions` refer to.
+REFERENCE_HEIGHT = 240
+
+
+@dataclass(frozen=True)
+class Background:
+    """Background model of one view.
+
+    Attributes:
+        mean: (H, W, 3) float32 BGR background colour.
+        sigma: (H, W) float32 per-pixel noise (grey levels), or None when the
+            model came from a single frame (the noise is then estimated per image).
+    """
+
+    mean: np.ndarray
+    sigma: np.ndarray | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.mean.shape[:2]
+
+
+def sample_indices(n_frames: int, n_samples: int = MEDIAN_SAMPLES) -> list[int]:
+    """Up to ``n_samples`` frame indices spread evenly over ``[0, n_frames)``."""
+    if n_frames <= 0:
+        return []
+    k = min(n_samples, n_frames)
+    return sorted({int(round(x)) for x in np.linspace(0, n_frames - 1, k)})
+
+
+def background_from_frames(frames: Sequence[np.ndarray]) -> Background:
+    """Per-pixel temporal median of ``frames`` (each (H, W, 3) uint8) of one view.
+
+    With several frames the per-pixel noise is their median absolute
+    deviation (a moving subject does not inflate it where it passes rarely).
+    """
+    if len(frames) == 0:
+        raise InputError("background: no frames")
+    shapes = {f.shape for f in frames}
+    if len(shapes) != 1:
+        raise InputError(f"background: frames of different sizes {sorted(shapes)}")
+    stack = np.stack([np.asarray(f, np.float32) for f in frames])
+    if stack.ndim != 4 or stack.shape[-1] != 3:
+        raise InputError(f"background: expected (H, W, 3) colour frames, got {stack.shape[1:]}")
+    med = np.median(stack, axis=0)
+    if len(frames) < 3:
+        return Background(med.astype(np.float32), None)
+    mad = np.median(np.abs(stack - med[None]), axis=0).max(axis=2)
+    return Background(med.astype(np.float32), (MAD_TO_SIGMA * mad).astype(np.float32))
+
+
+def colour_distortion(frame: np.ndarray, bg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Brightness ratio and chromaticity distortion of ``frame`` against ``bg``.
+
+    Args:
+        frame, bg: (H, W, 3) colour images (any numeric type).
+
+    Returns:
+        alpha: (H, W) ratio ``<I, B> / <B, B>`` (1 = same brightness).
+        cd: (H, W) ``|I - alpha B|`` in grey levels (0 = same chromaticity).
+    """
+    I = np.asarray(frame, np.float32)
+    B = np.asarray(bg, np.float32)
+    bb = np.einsum("hwc,hwc->hw", B, B) + 1.0
+    alpha = np.einsum("hwc,hwc->hw", I, B) / bb
+    cd = np.linalg.norm(I - alpha[..., None] * B, axis=2)
+    return alpha, cd
+
+
+def raw_foreground(frame: np.ndarray, background: Background,
+                   options: SilhouetteOptions = SilhouetteOptions()) -> np.ndarray:
+    """Per-pixel foreground decision before morphology: (H, W) bool."""
+    if frame.shape[:2] != background.shape:
+        raise InputError(f"background is {background.shape[1]}x{background.shape[0]}, "
+                         f"the frame {frame.shape[1]}x{frame.shape[0]}")
+    alpha, cd = colour_distortion(frame, background.mean)
+    if background.sigma is None:
+        sigma = max(MIN_NOISE, float(np.median(cd)) / RAYLEIGH_MEDIAN)
+    else:
+        sigma = np.maximum(background.sigma, MIN_NOISE)
+    thr = np.maximum(options.threshold * sigma, options.min_difference)
+    bnorm = np.linalg.norm(background.mean, axis=2)
+    dbright = (alpha - 1.0) * bnorm  # grey levels along the background colour
+    fg = cd > thr
+    fg |= dbright > thr                              # brighter: never a shadow
+    darker = -dbright > thr
+    fg |= darker & (alpha < options.shadow_min_brightness)  # too dark for a shadow
+    return fg
+
+
+def _kernel(px: int, height: int) -> np.ndarray | None:
+    k = int(round(px * height / REFERENCE_HEIGHT))
+    if k < 2:
+        return None
+    k |= 1
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+
+
+def clean_mask(mask: np.ndarray, options: SilhouetteOptions = SilhouetteOptions()) -> np.ndarray:
+    """Morphology on a raw mask: open, close, drop small blobs, fill small holes."""
+    m = np.asarray(mask, np.uint8)
+    H, W = m.shape
+    ko = _kernel(options.open_px, H)
+    if ko is not None:
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, ko)
+    kc = _kernel(options.close_px, H)
+    if kc is not None:
+        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, kc)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    if n > 1:
+        areas = stats[1:, cv2.CC_STAT_AREA]
+        keep_min = max(options.min_blob_frac * H * W, options.min_blob_rel * areas.max())
+        keep = np.concatenate([[False], areas >= keep_min])
+        m = keep[lab].astype(np.uint8)
+    # holes: background components that do not touch the border
+    inv = (1 - m).astype(np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(inv, connectivity=4)
+    if n > 1:
+        x, y, w, h, area = (stats[:, i] for i in range(5))
+        inner = (x > 0) & (y > 0) & (x + w < W) & (y + h < H)
+        small = inner & (area < options.hole_frac * H * W)
+        small[0] = False
+        m = m | small[lab].astype(np.uint8)
+    return m.astype(bool)
+
+
+def foreground_mask(frame: np.ndarray, background: Background,
+                    options: SilhouetteOptions = SilhouetteOptions()) -> np.ndarray:
+    """Foreground silhouette of one view: (H, W) bool."""
+    return clean_mask(raw_foreground(frame, background, options), options)
+
+
+def foreground_masks(views: Sequence[np.ndarray], backgrounds: Sequence[Background],
+                     options: SilhouetteOptions = SilhouetteOptions()) -> list[np.ndarray]:
+    """:func:`foreground_mask` of every view (backgrounds in the same order)."""
+    if len(views) != len(backgrounds):
+        raise InputError(f"{len(views)} views but {len(backgrounds)} backgrounds")
+    return [foreground_mask(v, b, options) for v, b in zip(views, backgrounds)]
+
+
+# ---------------------------------------------------------------------------
+# distance fields
+
+
+def signed_distance(mask: np.ndarray) -> np.ndarray:
+    """Signed distance (px) to the boundary of ``mask``: (H, W) bool -> (H, W) float32.
+
+    Negative inside, positive outside; the boundary lies half-way between a
+    mask pixel and its outside neighbour, so the pixels next to it read -0.5
+    (inside) and +0.5 (outside). An empty mask reads +inf-like large values
+    (the image diagonal); a full one the negative of it.
+    """
+    m = np.asarray(mask, bool)
+    H, W = m.shape
+    big = float(np.hypot(H, W))
+    if not m.any():
+        return np.full((H, W), big, np.float32)
+    if m.all():
+        return np.full((H, W), -big, np.float32)
+    m8 = m.astype(np.uint8)
+    d_out = cv2.distanceTransform(1 - m8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    d_in = cv2.distanceTransform(m8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.where(m, 0.5 - d_in, d_out - 0.5).astype(np.float32)
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two (H, W) bool masks (1.0 when both are empty)."""
+    a = np.asarray(a, bool)
+    b = np.asarray(b, bool)
+    union = np.count_nonzero(a | b)
+    if union == 0:
+        return 1.0
+    return float(np.count_nonzero(a & b) / union)
