@@ -64,6 +64,11 @@ MIN_EQUATIONS = 50
 #: A frame is 'diverged' when its final residual exceeds this factor times the residual
 #: with no motion at all (and the noise floor).
 DIVERGE_RATIO = 2.0
+#: A frame is 'lost' when its final residual exceeds this factor times the median final
+#: residual of the recent good frames (the model no longer explains the images).
+LOST_RESIDUAL_RATIO = 3.0
+#: Good frames whose residuals form that reference.
+RESIDUAL_HISTORY = 30
 #: Damped-velocity factor of the motion prediction (measured; see README).
 PREDICT_DAMPING = 0.7
 
@@ -479,6 +484,7 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
     t_start = time.perf_counter()
     pose = pose_from_world(body, init_T)
     prev_pose: Pose | None = None
+    history: list[float] = []
     it = iter(video)
     frame = first_frame
     n = 0
@@ -511,6 +517,12 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
                 if res2.status == STATUS_OK or res2.residual < res.residual:
                     new_pose, res = new_pose2, res2
                     res.flags = sorted(set(res.flags) | {"retried"})
+            if res.status == STATUS_OK and len(history) >= 5 and \
+                    res.residual > LOST_RESIDUAL_RATIO * max(float(np.median(history)), MIN_SIGMA):
+                res.status = STATUS_LOST
+                res.flags = sorted(set(res.flags) | {"residual_high"})
+            if res.status == STATUS_OK:
+                history = (history + [res.residual])[-RESIDUAL_HISTORY:]
             prev_pose, pose = pose, new_pose
             tracker.advance()
             status = res.status

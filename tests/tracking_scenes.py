@@ -34,8 +34,8 @@ def background(u: np.ndarray, v: np.ndarray, cam_index: int) -> np.ndarray:
     return 90.0 + 30.0 * np.sin(0.11 * u + 0.5 * cam_index) * np.cos(0.07 * v)
 
 
-def box_body(two_parts: bool = False, dofs_child=("rx", "ry", "rz")):
-    """A free box (6 dof), optionally with a hinged child box."""
+def box_body(two_parts: bool = False, dofs_child=("rx", "ry", "rz"), hidden: bool = False):
+    """A free box (6 dof), optionally with a hinged child box and a box hidden inside the base."""
     text = """
 name: boxes
 parts:
@@ -52,6 +52,14 @@ parts:
     joint: [0.0, 0.20, 0.20]
     dof: [{", ".join(dofs_child)}]
     shape: {{kind: box, center: [0, 0.25, 0], extents: [0.12, 0.50, 0.12]}}
+"""
+    if hidden:
+        text += """
+  inner:
+    parent: base
+    joint: [0.0, 0.0, 0.0]
+    dof: [rx, ry, rz]
+    shape: {kind: box, center: [0, 0, 0], extents: [0.1, 0.1, 0.1]}
 """
     return parse_body(text)
 
@@ -134,3 +142,50 @@ class BoxRenderer:
 
     def render_all(self, T_world_part):
         return [self.render(T_world_part, i) for i in range(len(self.cameras))]
+
+
+def textured_views(renderer, body, T_world_part, cameras):
+    """Grey views of a mesh body: the renderer's depth back-projected, the part texture looked up.
+
+    Returns a list of (H, W) float32 grey images (aliased edges; static background).
+    """
+    out = []
+    for i, cam in enumerate(cameras):
+        labels, depth = renderer.render(T_world_part, i)
+        h, w = labels.shape
+        vv, uu = np.nonzero(labels)
+        z = depth[vv, uu].astype(float)
+        K = cam.K
+        p_cam = np.stack([(uu - K[0, 2]) / K[0, 0] * z, (vv - K[1, 2]) / K[1, 1] * z, z], 1)
+        p_w = cam.cam_to_world(p_cam)
+        part = labels[vv, uu].astype(np.int64) - 1
+        R = T_world_part[part, :3, :3]
+        p_part = np.einsum("nji,nj->ni", R, p_w - T_world_part[part, :3, 3])
+        uu_all, vv_all = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+        img = background(uu_all, vv_all, i)
+        img[vv, uu] = texture(p_part, part)
+        out.append(img.astype(np.float32))
+    return out
+
+
+def wave_motion(body, n_frames, speed=1.0, seed=0):
+    """A smooth whole-body motion: every rotation dof a sum of two sinusoids, the root drifting.
+
+    Returns a list of Pose (frame 0 at a bent, asymmetric pose).
+    """
+    from mvtrack.kinematics import Pose, apply_increment, rest_pose
+
+    rng = np.random.default_rng(seed)
+    lay = body.layout
+    amp = rng.uniform(0.15, 0.45, lay.n)
+    f1 = rng.uniform(0.01, 0.03, lay.n) * speed
+    ph = rng.uniform(0, 2 * np.pi, lay.n)
+    poses = []
+    base = rest_pose(body)
+    for t in range(n_frames):
+        d = amp * np.sin(2 * np.pi * f1 * t + ph)
+        d[:3] = np.array([0.2 * np.sin(0.02 * speed * t), 0.1 * np.sin(0.013 * speed * t), 0.0])
+        d[3:6] *= 0.3
+        # build each frame from the rest pose: local rotations exp(d) per part
+        poses.append(apply_increment(body, base, d))
+    return poses

@@ -1,0 +1,172 @@
+"""The tracker: exact pose arithmetic, single-frame recovery, sequences, statuses, the CLI."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from tracking_scenes import BoxRenderer, box_body, raycast, ring, textured_views, wave_motion
+
+from mvtrack.cli import main
+from mvtrack.evaluate import evaluate
+from mvtrack.kinematics import apply_increment, forward_kinematics, increment_between, rest_pose
+from mvtrack.posefile import PoseFrame, PoseReader, PoseWriter, write_poses
+from mvtrack.render import Renderer
+from mvtrack.rig import Layout, Rig, write_rig
+from mvtrack.tracker import PoseMath, TrackOptions, Tracker, track
+
+
+class ListSink:
+    def __init__(self):
+        self.frames = []
+
+    def write(self, f):
+        self.frames.append(f)
+
+
+def test_pose_math_equals_kinematics(body, rng):
+    pm = PoseMath(body)
+    pose = apply_increment(body, rest_pose(body), rng.normal(0, 0.5, body.layout.n))
+    for scale in (1e-10, 0.05, 1.0):
+        d = rng.normal(0, scale, body.layout.n)
+        a = pm.apply(pose, d)
+        b = apply_increment(body, pose, d)
+        np.testing.assert_allclose(a.R_local, b.R_local, atol=1e-12)
+        np.testing.assert_allclose(a.t_root, b.t_root, atol=1e-12)
+    o = PoseMath.orthonormalize(pm.apply(pose, d))
+    np.testing.assert_allclose(np.einsum("pji,pjk->pik", o.R_local, o.R_local), np.tile(np.eye(3), (12, 1, 1)),
+                               atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def box_scene():
+    body = box_body(two_parts=True)
+    cams = ring(n=3, radius=2.2)
+    A = apply_increment(body, rest_pose(body), np.r_[0.0, 0, 0, 0.1, -0.1, 0.2, 0.1, 0.2, -0.3])
+    return body, cams, A
+
+
+def test_single_frame_known_increment_is_recovered(box_scene):
+    """Render pose A and A + delta (textured boxes, 3 views), solve once: the increment is delta."""
+    body, cams, A = box_scene
+    delta = np.r_[0.02, -0.015, 0.01, 0.04, -0.03, 0.05, 0.08, -0.05, 0.06]
+    B = apply_increment(body, A, delta)
+    TA, TB = forward_kinematics(body, A), forward_kinematics(body, B)
+    rend = BoxRenderer(body, cams)
+    tr = Tracker(body, cams, TrackOptions(), rend)
+    tr.load([raycast(body, TA, c, i, 2)[0] for i, c in enumerate(cams)])
+    tr.advance()
+    tr.load([raycast(body, TB, c, i, 2)[0] for i, c in enumerate(cams)])
+    P, res = tr.solve_frame(A, rend.render_all(TA))
+    err = increment_between(body, A, P) - delta
+    assert np.abs(err[:3]).max() < 1e-3       # m
+    assert np.abs(err[3:]).max() < 5e-3       # rad (the small arm's twist is the weakest)
+    assert res.status == "ok" and res.residual < 0.3 * res.residual_start
+    assert res.n_equations > 2000 and res.iterations >= 3
+    # one plain Gauss-Newton step at full resolution (the paper's single solve) gets much less
+    tr1 = Tracker(body, cams, TrackOptions(levels=1, iterations=1, robust="none"), rend)
+    tr1.load([raycast(body, TA, c, i, 2)[0] for i, c in enumerate(cams)])
+    tr1.advance()
+    tr1.load([raycast(body, TB, c, i, 2)[0] for i, c in enumerate(cams)])
+    P1, _ = tr1.solve_frame(A, rend.render_all(TA))
+    assert np.abs(increment_between(body, A, P1) - delta).max() > 5 * np.abs(err).max()
+
+
+def test_hidden_part_keeps_its_pose():
+    """A part no camera sees (inside the base) gets zero increment: its local rotation is unchanged."""
+    body = box_body(two_parts=True, hidden=True)
+    cams = ring(n=2, radius=2.2)
+    A = apply_increment(body, rest_pose(body), np.r_[0, 0, 0, 0.1, 0, 0.2, 0.1, 0.2, -0.3, 0.3, -0.2, 0.1])
+    delta = np.r_[0.01, 0.0, 0.0, 0.0, 0.03, 0.0, 0.0, 0.05, 0.0, 0.0, 0.0, 0.0]
+    B = apply_increment(body, A, delta)
+    TA, TB = forward_kinematics(body, A), forward_kinematics(body, B)
+    rend = BoxRenderer(body, cams)
+    assert not any((rend.render(TA, i)[0] == 3).any() for i in range(2))
+    tr = Tracker(body, cams, TrackOptions(), rend)
+    tr.load([raycast(body, TA, c, i)[0] for i, c in enumerate(cams)])
+    tr.advance()
+    tr.load([raycast(body, TB, c, i)[0] for i, c in enumerate(cams)])
+    P, res = tr.solve_frame(A, rend.render_all(TA))
+    np.testing.assert_allclose(P.R_local[2], A.R_local[2], atol=1e-12)
+    assert np.abs(increment_between(body, A, P)[:9] - delta[:9]).max() < 3e-3
+
+
+@pytest.fixture(scope="module")
+def mesh_sequence():
+    from mvtrack.body import load_default_body
+
+    body = load_default_body()
+    cams = ring(n=4, radius=3.5, height=1.4)
+    rend = Renderer(body, cams, backend="numba")
+    Ts = [forward_kinematics(body, p) for p in wave_motion(body, 40, speed=1.5)]
+    video = [textured_views(rend, body, T, cams) for T in Ts]
+    return body, cams, rend, Ts, video
+
+
+def test_sequence_of_the_39_parameter_body(mesh_sequence):
+    """4 views, all 39 parameters, 40 frames of whole-body motion: a few mm, every frame ok, streamed."""
+    body, cams, rend, Ts, video = mesh_sequence
+    rig = Rig(30.0, Layout("separate"), tuple(cams))
+    buf = io.StringIO()
+    summary = track(rig, body, video, Ts[0], TrackOptions(), PoseWriter(buf), first_frame=7, renderer=rend)
+    assert summary.frames == 40 and summary.status_counts == {"ok": 40}
+    frames = list(PoseReader(io.StringIO(buf.getvalue())))
+    assert [f.frame for f in frames] == list(range(7, 47))
+    assert frames[3].time == pytest.approx(10 / 30)
+    for key in ("residual", "n_equations", "iterations", "timings", "flags"):
+        assert key in frames[5].extra
+    assert set(frames[5].extra["timings"]) >= {"render", "gradients", "build", "solve", "io"}
+    truth = [PoseFrame.from_T(i + 7, 0.0, "ok", body, T) for i, T in enumerate(Ts)]
+    s = evaluate(body, frames, truth).summary()
+    assert s["joint_mean_mm"] < 10 and s["joint_max_mm"] < 60 and s["lost_frames"] == 0
+
+
+def test_unrelated_frame_is_not_ok(mesh_sequence):
+    body, cams, rend, Ts, video = mesh_sequence
+    rig = Rig(30.0, Layout("separate"), tuple(cams))
+    rng = np.random.default_rng(3)
+    bad = list(video[:12]) + [[rng.uniform(0, 255, v.shape).astype(np.float32) for v in video[12]]]
+    sink = ListSink()
+    track(rig, body, bad, Ts[0], TrackOptions(), sink, renderer=rend)
+    assert all(f.status == "ok" for f in sink.frames[:12])
+    assert sink.frames[12].status != "ok"
+
+
+def test_body_out_of_view_is_lost(mesh_sequence):
+    body, cams, rend, Ts, video = mesh_sequence
+    rig = Rig(30.0, Layout("separate"), tuple(cams))
+    far = Ts[0].copy()
+    far[:, :3, 3] += [50.0, 0, 0]  # behind / far outside every view
+    sink = ListSink()
+    track(rig, body, video[:3], far, TrackOptions(), sink, renderer=rend)
+    assert [f.status for f in sink.frames[1:]] == ["lost", "lost"]
+
+
+def test_track_cli_quad_video_with_camera_subset(mesh_sequence, tmp_path):
+    from mvtrack.body import default_body_path
+    from mvtrack.video import VideoSink
+
+    body, cams, rend, Ts, video = mesh_sequence
+    rig = Rig(30.0, Layout("quad", tuple(c.name for c in cams)), tuple(cams))
+    write_rig(rig, tmp_path / "rig.yaml")
+    sink = VideoSink(rig, tmp_path / "video.avi")
+    for views in video[:12]:
+        sink.write([np.repeat(np.clip(v, 0, 255).astype(np.uint8)[:, :, None], 3, axis=2) for v in views])
+    sink.close()
+    write_poses([PoseFrame.from_T(2, 2 / 30, "ok", body, Ts[2])], tmp_path / "init.jsonl")
+    runner = CliRunner()
+    res = runner.invoke(main, ["-q", "track", str(tmp_path / "rig.yaml"), str(tmp_path / "video.avi"),
+                               "--body", default_body_path(), "--init", str(tmp_path / "init.jsonl"),
+                               "--start", "2", "--frames", "8", "--cameras", "cam1,cam3",
+                               "-o", str(tmp_path / "poses.jsonl")])
+    assert res.exit_code == 0, res.output
+    frames = list(PoseReader(tmp_path / "poses.jsonl"))
+    assert [f.frame for f in frames] == list(range(2, 10))
+    truth = [PoseFrame.from_T(i, 0.0, "ok", body, T) for i, T in enumerate(Ts)]
+    assert evaluate(body, frames, truth).summary()["joint_mean_mm"] < 25
+    res = runner.invoke(main, ["-q", "track", str(tmp_path / "rig.yaml"), str(tmp_path / "video.avi"),
+                               "--body", default_body_path(), "--init", str(tmp_path / "init.jsonl"),
+                               "--cameras", "cam9", "-o", "-"])
+    assert res.exit_code == 2 and "cam9" in res.output
