@@ -146,6 +146,25 @@ def _patch_osmesa_context_key() -> None:
     cd.getContext = getContext
 
 
+def _fit_osmesa_viewport(offscreen, width: int, height: int) -> None:
+    """Resize an OSMesa context's default framebuffer in place.
+
+    pyrender treats OSMesa as unable to resize and destroys and re-creates the
+    whole context (shaders, meshes) whenever the viewport size changes, e.g.
+    at every switch between cameras of different sizes. OSMesa itself takes a
+    new size at ``OSMesaMakeCurrent`` as long as the buffer is large enough, so
+    grow the buffer if needed and give the platform the new size.
+    """
+    plat = offscreen._platform
+    if (plat.viewport_width, plat.viewport_height) == (width, height):
+        return
+    from OpenGL import arrays
+
+    if plat._buffer is None or plat._buffer.size < width * height * 4:
+        plat._buffer = arrays.GLubyteArray.zeros((height, width, 4))
+    plat.viewport_width, plat.viewport_height = width, height
+
+
 def _import_pyrender(platform: str):
     """Import pyrender for ``platform`` (the environment must already name it)."""
     # numpy 2 removed np.infty, which pyrender 0.1.45 still uses (mesh bounds,
@@ -199,6 +218,9 @@ def gl_context(platform: str | None = None) -> _GLContext:
         platform = env or None
     elif platform not in GL_PLATFORMS:
         raise RenderError(f"unknown GL platform {platform!r}: expected one of {', '.join(GL_PLATFORMS)}")
+    if sys.flags.optimize:
+        # pyrender makes GL calls inside assert statements, which -O strips
+        raise RenderError("pyrender backends do not work under python -O (use the numba backend)")
     with _CONTEXT_LOCK:
         if _CONTEXT is not None:
             if platform is not None and platform != _CONTEXT.platform:
@@ -322,6 +344,8 @@ class Renderer:
         self._scene.main_camera_node = self._cam_nodes[i]
         off = self._ctx.offscreen
         off.viewport_width, off.viewport_height = cam.size
+        if self._ctx.platform == "osmesa":
+            _fit_osmesa_viewport(off, *cam.size)
         color, depth = off.render(self._scene, pyrender.RenderFlags.SEG, seg_node_map=self._seg_map)
         return np.ascontiguousarray(color[..., 0]), np.asarray(depth, np.float32)
 

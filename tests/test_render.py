@@ -375,6 +375,65 @@ def test_mvtrack_gl_env_forces_platform(tmp_path):
     assert results[0][0] == "osmesa"
 
 
+_CONTEXT_WORKER = textwrap.dedent("""
+    import json, pickle, sys
+    import numpy as np
+    from mvtrack import render
+    from mvtrack.errors import RenderError
+    with open(sys.argv[2], "rb") as fh:
+        jobs = pickle.load(fh)
+    def rss_mb():
+        return int(open("/proc/self/statm").read().split()[1]) * 4096 / 1e6
+    (b0, c0, p0), (b1, c1, p1) = jobs
+    r0 = render.Renderer(b0, c0, backend=sys.argv[1])
+    r1 = render.Renderer(b1, c1, backend=sys.argv[1])
+    ref0, ref1 = r0.render_all(p0[0]), r1.render_all(p1[0])
+    cache = len(render.gl_context().offscreen._renderer._program_cache._program_cache)
+    renderer_id = id(render.gl_context().offscreen._renderer)
+    m0 = rss_mb()
+    same = True
+    for k in range(15):  # alternate the two scenes in the one context
+        for r, p, ref in ((r0, p0, ref0), (r1, p1, ref1)):
+            for (la, da), (lb, db) in zip(r.render_all(p[0]), ref):
+                same &= bool(np.array_equal(la, lb) and np.array_equal(da, db))
+    out = {"same": same, "rss_growth_mb": rss_mb() - m0,
+           "cache_before": cache,
+           "same_gl_renderer": renderer_id == id(render.gl_context().offscreen._renderer),
+           "cache_after": len(render.gl_context().offscreen._renderer._program_cache._program_cache)}
+    other = "egl" if sys.argv[1] == "osmesa" else "osmesa"
+    try:
+        render.Renderer(b0, c0, backend=other)
+        out["switch_error"] = None
+    except RenderError as exc:
+        out["switch_error"] = str(exc)
+    print(json.dumps(out))
+""")
+#: Memory a GL process may gain over 30 alternating multi-view renders (MB);
+#: the unpatched OSMesa path gained about 4 MB per render.
+GL_RSS_GROWTH_MB = 20.0
+
+
+@pytest.mark.parametrize("backend", PYRENDER_BACKENDS)
+def test_gl_context_is_shared_reused_and_does_not_leak(backend, scenes, tmp_path):
+    import json
+
+    src = tmp_path / "jobs.pkl"
+    body, cams, poses = scenes[1]
+    with open(src, "wb") as fh:
+        pickle.dump([scenes[0], (body, cams, poses[:1])], fh)
+    env = dict(os.environ)
+    env.pop("PYOPENGL_PLATFORM", None)
+    proc = subprocess.run([sys.executable, "-c", _CONTEXT_WORKER, backend, str(src)],
+                          capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["same"], "alternating two renderers changed their images"
+    assert out["same_gl_renderer"], "the GL context was re-created"
+    assert out["cache_after"] == out["cache_before"], "shaders recompiled per render"
+    assert out["rss_growth_mb"] < GL_RSS_GROWTH_MB
+    assert "one GL platform per process" in out["switch_error"]
+
+
 def test_bad_backend_names_raise_render_error(monkeypatch):
     body, cams = analytic_body(), analytic_cameras()
     with pytest.raises(RenderError, match="unknown render backend"):
