@@ -1,0 +1,1 @@
+"""Benchmarks: ``python -m mvtrack.bench`` (``make bench``) runs every section."""
