@@ -368,6 +368,28 @@ def test_pyrender_auto_falls_back_to_osmesa(tmp_path):
     check_analytic(lab, dep, cams[0], poses[0])
 
 
+def test_no_working_backend_is_a_one_line_render_error():
+    code = textwrap.dedent("""
+        import sys
+        sys.path.insert(0, "tests")
+        from test_render import analytic_body, analytic_cameras
+        from mvtrack.errors import RenderError
+        from mvtrack.render import Renderer
+        try:
+            Renderer(analytic_body(), analytic_cameras(), backend="pyrender")
+        except RenderError as exc:
+            print("ERR", exc.exit_code, str(exc))
+    """)
+    env = dict(os.environ, MVTRACK_GL="egl", EGL_DEVICE_ID="99")
+    env.pop("PYOPENGL_PLATFORM", None)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                          timeout=SUBPROCESS_TIMEOUT_S,
+                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("ERR")]
+    assert len(lines) == 1 and lines[0].startswith("ERR 5 no off-screen rendering backend works (egl: ")
+
+
 def test_mvtrack_gl_env_forces_platform(tmp_path):
     body, cams, poses = analytic_body(), analytic_cameras()[:1], analytic_poses()[:1]
     results, _ = render_in_subprocess("pyrender", [(body, cams, poses)], tmp_path,
