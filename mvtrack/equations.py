@@ -123,7 +123,7 @@ class PointSet:
                         self.uv_ref[idx])
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, nogil=True)
 def _bilinear1(img, u, v):
     """Bilinear sample of (h, w) ``img`` at (u, v), clamped to the image."""
     h, w = img.shape
@@ -143,15 +143,44 @@ def _bilinear1(img, u, v):
             + b * ((1.0 - a) * img[v0 + 1, u0] + a * img[v0 + 1, u0 + 1]))
 
 
-@njit(cache=True, fastmath=True)
-def _extract_kernel(labels, depth, stride, fx, fy, cx, cy, T_part_cam, active, ref_img,
+@njit(cache=True, fastmath=True, nogil=True)
+def _row_spans(labels, lo, hi):
+    """Per row the first and last column with a non-zero label (lo > hi: none); 8 pixels a word."""
+    H, W = labels.shape
+    nw = W // 8
+    for v in range(H):
+        row = labels[v]
+        words = row[: nw * 8].view(np.uint64)
+        first = -1
+        last = -2
+        for k in range(nw):
+            if words[k] != 0:
+                for u in range(8 * k, 8 * k + 8):
+                    if row[u] != 0:
+                        if first < 0:
+                            first = u
+                        last = u
+        for u in range(nw * 8, W):
+            if row[u] != 0:
+                if first < 0:
+                    first = u
+                last = u
+        lo[v] = first if first >= 0 else W
+        hi[v] = last
+
+
+@njit(cache=True, fastmath=True, nogil=True)
+def _extract_kernel(labels, depth, lo, hi, stride, fx, fy, cx, cy, T_part_cam, active, ref_img,
                     boundary_weight, out_p, out_ref, out_w, out_uv, part_start):
     H, W = labels.shape
     P = T_part_cam.shape[0]
     off = stride // 2
     counts = np.zeros(P + 1, np.int64)
     for v in range(off, H, stride):
-        for u in range(off, W, stride):
+        if lo[v] > hi[v]:
+            continue
+        u0 = off + ((max(lo[v] - off, 0) + stride - 1) // stride) * stride
+        for u in range(u0, hi[v] + 1, stride):
             lab = labels[v, u]
             if lab == 0 or lab > P:
                 continue
@@ -165,7 +194,10 @@ def _extract_kernel(labels, depth, stride, fx, fy, cx, cy, T_part_cam, active, r
     fill = counts[:P].copy()
     s = 1.0 / stride
     for v in range(off, H, stride):
-        for u in range(off, W, stride):
+        if lo[v] > hi[v]:
+            continue
+        u0 = off + ((max(lo[v] - off, 0) + stride - 1) // stride) * stride
+        for u in range(u0, hi[v] + 1, stride):
             lab = labels[v, u]
             if lab == 0 or lab > P:
                 continue
@@ -177,10 +209,9 @@ def _extract_kernel(labels, depth, stride, fx, fy, cx, cy, T_part_cam, active, r
             fill[j] += 1
             x = (u - cx) / fx * z
             y = (v - cy) / fy * z
-            T = T_part_cam[j]
-            out_p[k, 0] = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
-            out_p[k, 1] = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
-            out_p[k, 2] = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3]
+            out_p[k, 0] = T_part_cam[j, 0, 0] * x + T_part_cam[j, 0, 1] * y + T_part_cam[j, 0, 2] * z + T_part_cam[j, 0, 3]
+            out_p[k, 1] = T_part_cam[j, 1, 0] * x + T_part_cam[j, 1, 1] * y + T_part_cam[j, 1, 2] * z + T_part_cam[j, 1, 3]
+            out_p[k, 2] = T_part_cam[j, 2, 0] * x + T_part_cam[j, 2, 1] * y + T_part_cam[j, 2, 2] * z + T_part_cam[j, 2, 3]
             ul = (u + 0.5) * s - 0.5
             vl = (v + 0.5) * s - 0.5
             out_uv[k, 0] = ul
@@ -194,6 +225,14 @@ def _extract_kernel(labels, depth, stride, fx, fy, cx, cy, T_part_cam, active, r
                        or labels[v - stride, u] != lab or labels[v + stride, u] != lab)
             out_w[k] = boundary_weight if bnd else 1.0
     return counts[P]
+
+
+def row_spans(labels: np.ndarray, out: tuple[np.ndarray, np.ndarray] | None = None):
+    """(H, W) uint8 labels -> per row (lo, hi) int64 column span of the foreground (lo > hi: empty)."""
+    H = labels.shape[0]
+    lo, hi = out if out is not None else (np.empty(H, np.int64), np.empty(H, np.int64))
+    _row_spans(np.ascontiguousarray(labels), lo, hi)
+    return lo, hi
 
 
 class PointBuffer:
@@ -212,7 +251,7 @@ class PointBuffer:
 
 def extract_points(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
                    T_world_part: np.ndarray, active: np.ndarray, ref_img: np.ndarray, stride: int,
-                   boundary_weight: float, buf: PointBuffer | None = None) -> PointSet:
+                   boundary_weight: float, buf: PointBuffer | None = None, spans=None) -> PointSet:
     """Model points of one view from its render at the reference pose.
 
     Args:
@@ -227,6 +266,7 @@ def extract_points(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, T_world
         stride: sample every ``stride``-th render pixel (``2**level``).
         boundary_weight: static weight of pixels on a region boundary.
         buf: optional preallocated buffers (the result aliases them).
+        spans: optional :func:`row_spans` of ``labels`` (computed if None; share it between levels).
 
     Returns:
         A :class:`PointSet` (views into ``buf`` when given).
@@ -235,7 +275,8 @@ def extract_points(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, T_world
     if buf is None:
         buf = PointBuffer((labels.shape[1], labels.shape[0]), stride, P)
     T_part_cam = np.linalg.inv(T_world_part) @ T_world_cam
-    n = _extract_kernel(labels, depth, int(stride), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
+    lo, hi = row_spans(labels) if spans is None else spans
+    n = _extract_kernel(labels, depth, lo, hi, int(stride), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
                         float(K[1, 2]), np.ascontiguousarray(T_part_cam[:, :3, :]), active, ref_img,
                         float(boundary_weight), buf.p, buf.ref, buf.w, buf.uv, buf.part_start)
     return PointSet(buf.p[:n], buf.ref[:n], buf.w[:n], buf.part_start, buf.uv[:n])
@@ -259,7 +300,7 @@ def _robust_weight(kind, c, r):
     return 1.0
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, nogil=True)
 def _accumulate_kernel(p_part, ref, wstat, part_start, T_world_part, R_cw, t_cw, fx, fy, cx, cy,
                        stack, robust_kind, robust_c, do_matrix, M, vec, stats, resid):
     """One view: residuals into ``resid`` and, when ``do_matrix``, blocks into M (P,6,6), vec (P,6)."""
@@ -388,7 +429,7 @@ def _accumulate_kernel(p_part, ref, wstat, part_start, T_world_part, R_cw, t_cw,
     stats[4] += wsum
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, nogil=True)
 def _assemble_kernel(M, vec, T_world_part, col_part, col_code, chain_tab, chain_len, H, g):
     """H += sum_j C_j^T M_j C_j, g += sum_j C_j^T vec_j over each part's chain columns.
 

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from numba import njit
+
 from .camera import Camera
 
 #: Standard deviation (level-0 pixels of the finer level) of the Gaussian blur before
@@ -83,6 +85,32 @@ def gradients(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE)
     gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE)
     return gx, gy
+
+
+@njit(cache=True, fastmath=True, nogil=True)
+def _fill_stack(img, out):
+    h, w = img.shape
+    for v in range(h):
+        vm = v - 1 if v > 0 else 0
+        vp = v + 1 if v < h - 1 else h - 1
+        for u in range(w):
+            um = u - 1 if u > 0 else 0
+            up = u + 1 if u < w - 1 else w - 1
+            out[v, u, 0] = img[v, u]
+            out[v, u, 1] = 0.5 * (img[v, up] - img[v, um])
+            out[v, u, 2] = 0.5 * (img[vp, u] - img[vm, u])
+
+
+def gradient_stack(image: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """(h, w) float32 -> (h, w, 3) float32 interleaved (image, gx, gy), gradients as :func:`gradients`.
+
+    The layout the equation builder samples (the three values of a pixel side by side).
+    """
+    img = np.ascontiguousarray(image, np.float32)
+    if out is None:
+        out = np.empty(img.shape + (3,), np.float32)
+    _fill_stack(img, out)
+    return out
 
 
 def half(image: np.ndarray, sigma: float = PYRAMID_SIGMA) -> np.ndarray:

@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
 #: Marquardt damping: fraction of each diagonal entry added to it.
 LM_LAMBDA = 1e-3
@@ -129,23 +130,42 @@ def solve_increment(H: np.ndarray, g: np.ndarray, is_trans: np.ndarray,
     A = H.copy()
     A[np.diag_indices(n)] += (options.lm_lambda + extra_damping) * d + mu
     try:
-        L = np.linalg.cholesky(A)
-    except np.linalg.LinAlgError:
+        delta = cho_solve(cho_factor(A, check_finite=False), g, check_finite=False)
+    except LinAlgError:
         return Solution(np.zeros(n), False, n_observed=n_obs, flags=flags + ["singular"])
-    y = np.linalg.solve(L, g)
-    delta = np.linalg.solve(L.T, y)
     if not np.all(np.isfinite(delta)):
         return Solution(np.zeros(n), False, n_observed=n_obs, flags=flags + ["nonfinite"])
     cond = cond_data = float("nan")
     ok = True
     if check:
-        cond = _scaled_cond(A)
-        if n_obs > 0:
-            idx = np.flatnonzero(observed)
-            cond_data = _scaled_cond(H[np.ix_(idx, idx)])
-        if cond > options.max_cond:
-            ok = False
-            flags.append("singular")
-        if not cond_data <= options.ill_cond_data:
-            flags.append("ill_conditioned")
+        cond, cond_data, cflags = conditioning(H, A, observed, options)
+        flags += cflags
+        ok = "singular" not in cflags
     return Solution(delta, ok, cond, cond_data, n_obs, float(delta @ g), flags)
+
+
+def conditioning(H: np.ndarray, A: np.ndarray, observed: np.ndarray,
+                 options: SolverOptions = SolverOptions()) -> tuple[float, float, list]:
+    """Condition numbers (Jacobi-scaled) of the damped system ``A`` and of the data ``H``
+    over its ``observed`` columns, and the flags they raise."""
+    flags = []
+    cond = _scaled_cond(A)
+    cond_data = float("nan")
+    if observed.any():
+        idx = np.flatnonzero(observed)
+        cond_data = _scaled_cond(H[np.ix_(idx, idx)])
+    if not cond <= options.max_cond:
+        flags.append("singular")
+    if not cond_data <= options.ill_cond_data:
+        flags.append("ill_conditioned")
+    return cond, cond_data, flags
+
+
+def check_system(H: np.ndarray, is_trans: np.ndarray, options: SolverOptions = SolverOptions()) -> tuple[float, float, list]:
+    """:func:`conditioning` of the system :func:`solve_increment` would solve for ``H``."""
+    d = np.diag(H)
+    scale = kind_scale(H, is_trans)
+    mu = np.maximum(options.prior_rel * scale, PRIOR_FLOOR)
+    A = H.copy()
+    A[np.diag_indices(len(d))] += options.lm_lambda * d + mu
+    return conditioning(H, A, d > UNOBSERVED_REL * scale, options)

@@ -24,19 +24,22 @@ downstream is pinhole.
 from __future__ import annotations
 
 import logging
+import queue
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+from numba import njit
 
 from . import equations as eq
 from .body import Body
 from .camera import Camera
 from .errors import InputError, TrackingError
-from .imageops import Undistorter, gradients, half, level_camera, max_levels, to_grey
-from .kinematics import Pose, forward_kinematics, increment_between, pose_from_world
+from .imageops import Undistorter, gradient_stack, half, level_camera, max_levels, to_grey
+from .kinematics import Pose, increment_between, pose_from_world
 from .posefile import PoseFrame
-from .solver import SolverOptions, solve_increment
+from .solver import SolverOptions, check_system, solve_increment
 
 log = logging.getLogger(__name__)
 
@@ -142,6 +145,29 @@ class FrameResult:
 # fast pose arithmetic (vectorised versions of kinematics.apply_increment / FK)
 
 
+@njit(cache=True, nogil=True)
+def _fk_kernel(R_local, t_root, parent, offsets, out):
+    """Forward kinematics (parents before children): (P,3,3), (3,) -> out (P,4,4) T_world_part."""
+    P = R_local.shape[0]
+    for j in range(P):
+        p = parent[j]
+        for a in range(3):
+            out[j, 3, a] = 0.0
+        out[j, 3, 3] = 1.0
+        if p < 0:
+            for a in range(3):
+                for b in range(3):
+                    out[j, a, b] = R_local[j, a, b]
+                out[j, a, 3] = t_root[a]
+        else:
+            for a in range(3):
+                for b in range(3):
+                    out[j, a, b] = (out[p, a, 0] * R_local[j, 0, b] + out[p, a, 1] * R_local[j, 1, b]
+                                    + out[p, a, 2] * R_local[j, 2, b])
+                out[j, a, 3] = (out[p, a, 0] * offsets[j, 0] + out[p, a, 1] * offsets[j, 1]
+                                + out[p, a, 2] * offsets[j, 2] + out[p, a, 3])
+
+
 class PoseMath:
     """Vectorised increment integration and forward kinematics for one body.
 
@@ -156,8 +182,10 @@ class PoseMath:
         self.col_code = cols.code
         self.P = len(body.parts)
         self.root = int(np.flatnonzero(body.parent_index < 0)[0])
-        self.parent = body.parent_index
-        self.offsets = body.joint_offsets
+        self.parent = np.ascontiguousarray(body.parent_index, dtype=np.int64)
+        self.offsets = np.ascontiguousarray(body.joint_offsets, dtype=float)
+        if np.any(self.parent >= np.arange(self.P)):
+            raise InputError("body parts must be listed parents first")
 
     def apply(self, pose: Pose, delta: np.ndarray) -> Pose:
         V = np.zeros((self.P, 6))
@@ -176,7 +204,11 @@ class PoseMath:
         return Pose(pose.R_local @ E, t)
 
     def fk(self, pose: Pose) -> np.ndarray:
-        return forward_kinematics(self.body, pose)
+        """(P, 4, 4) T_world_part (a new array)."""
+        out = np.empty((self.P, 4, 4))
+        _fk_kernel(np.ascontiguousarray(pose.R_local), np.ascontiguousarray(pose.t_root, dtype=float),
+                   self.parent, self.offsets, out)
+        return out
 
     @staticmethod
     def orthonormalize(pose: Pose) -> Pose:
@@ -202,10 +234,7 @@ class ViewImages:
         for lev, st in enumerate(self.stacks):
             if lev > 0:
                 img = half(img)
-            gx, gy = gradients(img)
-            st[:, :, 0] = img
-            st[:, :, 1] = gx
-            st[:, :, 2] = gy
+            gradient_stack(img, st)
 
 
 class Tracker:
@@ -251,13 +280,21 @@ class Tracker:
         self._limits = self._joint_limit_table()
 
     # ---- images ----------------------------------------------------------------
-    def load(self, views) -> None:
-        """Undistort and pyramid a frame's views into the 'next' buffer."""
-        nxt = self.images[1 - self._cur]
+    def prepare(self, views) -> list[np.ndarray]:
+        """A frame's views -> undistorted float32 grey images (thread-safe; no tracker state)."""
         if len(views) != len(self.cameras):
             raise InputError(f"expected {len(self.cameras)} views per frame, got {len(views)}")
-        for vi, (view, und) in enumerate(zip(views, self.undistort)):
-            nxt[vi].fill(und(to_grey(view)))
+        return [und(to_grey(view)) for view, und in zip(views, self.undistort)]
+
+    def load_grey(self, greys) -> None:
+        """Pyramid a frame's prepared grey views into the 'next' buffer."""
+        nxt = self.images[1 - self._cur]
+        for vi, grey in enumerate(greys):
+            nxt[vi].fill(grey)
+
+    def load(self, views) -> None:
+        """Undistort and pyramid a frame's views into the 'next' buffer."""
+        self.load_grey(self.prepare(views))
 
     def advance(self) -> None:
         """The 'next' frame becomes the reference frame."""
@@ -289,7 +326,12 @@ class Tracker:
         from .rotations import log_so3
 
         n = 0
+        R = pose.R_local
+        tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
+        ang = np.arccos(np.clip((tr - 1.0) * 0.5, -1.0, 1.0))
         for j, lim, cols, codes in self._limits:
+            if ang[j] <= lim:
+                continue
             w = log_so3(pose.R_local[j])
             th = float(np.linalg.norm(w))
             if th <= lim:
@@ -364,6 +406,7 @@ class Tracker:
         n_it = 0
         cond = float("nan")
         failed = False
+        H_last = None
         for lev in reversed(range(self.levels)):
             level_pts = [p[lev] for p in pts]
             sizes = [(vi, lev, p.n) for vi, p in enumerate(level_pts)]
@@ -374,7 +417,6 @@ class Tracker:
                 self._pass(level_pts, lev, T, 1.0, False)
                 robust_c = self._robust_c(sizes)
             for it in range(iters):
-                last = lev == 0
                 ne.reset()
                 self._pass(level_pts, lev, T, robust_c, True)
                 if ne.n_equations < MIN_EQUATIONS:
@@ -384,11 +426,10 @@ class Tracker:
                 rot_scale = float(np.mean(np.diag(H)[~is_trans])) if np.any(~is_trans) else 1.0
                 if opt.joint_limits and self._limits and self._add_joint_limits(pose, rot_scale):
                     flags.add("joint_limit")
-                sol = solve_increment(H, g, is_trans, opt.solver, check=last)
+                if lev == 0:
+                    H_last = H.copy()
+                sol = solve_increment(H, g, is_trans, opt.solver)
                 n_it += 1
-                if last:
-                    cond = sol.cond_data
-                    flags.update(f for f in sol.flags if f in ("ill_conditioned",))
                 if not sol.ok:
                     flags.update(sol.flags)
                     failed = True
@@ -404,12 +445,17 @@ class Tracker:
                 pose = self.math.apply(pose, d)
                 T = self.math.fk(pose)
                 t_solve += time.perf_counter() - ts
-                if self.kind != eq.ROBUST_NONE:
+                if self.kind != eq.ROBUST_NONE and it < iters - 1:
                     robust_c = self._robust_c(sizes)
                 if max(rot, tra) * s < CONVERGED_STEP:
                     break
             if failed:
                 break
+        if H_last is not None:
+            ts = time.perf_counter()
+            _, cond, cflags = check_system(H_last, is_trans, opt.solver)
+            flags.update(f for f in cflags if f == "ill_conditioned")
+            t_solve += time.perf_counter() - ts
         pose = PoseMath.orthonormalize(pose)
         ne.reset()
         T = self.math.fk(pose)
@@ -435,6 +481,60 @@ class Tracker:
 
 # ---------------------------------------------------------------------------
 # the loop
+
+
+#: Frames decoded ahead by the reader thread (decoding overlaps the solve).
+PREFETCH_FRAMES = 3
+
+
+class _Prefetch:
+    """Iterate ``source`` in a background thread through ``fn``; errors re-raised in the caller."""
+
+    _END = object()
+
+    def __init__(self, source, fn, depth: int = PREFETCH_FRAMES):
+        self._it = iter(source)
+        self._fn = fn
+        self._q: queue.Queue = queue.Queue(maxsize=depth)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mvtrack-reader", daemon=True)
+        self._thread.start()
+
+    def _put(self, item) -> bool:
+        while not self._stop.is_set():
+            try:
+                self._q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _run(self) -> None:
+        try:
+            for item in self._it:
+                t = time.perf_counter()
+                out = self._fn(item)
+                if not self._put((out, time.perf_counter() - t)):
+                    return
+        except BaseException as exc:  # handed to the consumer
+            self._put(exc)
+            return
+        self._put(self._END)
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        item = self._q.get()
+        if item is self._END:
+            raise StopIteration
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
 
 
 @dataclass
@@ -483,20 +583,36 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
     sums: dict[str, float] = {}
     t_start = time.perf_counter()
     pose = pose_from_world(body, init_T)
+    reader = _Prefetch(video, tracker.prepare)
+    try:
+        n = _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, progress, summary,
+                        counts, sums)
+    finally:
+        reader.close()
+    if n == 0:
+        raise TrackingError("the video has no frames to track")
+    summary.frames = n
+    summary.status_counts = counts
+    summary.seconds = time.perf_counter() - t_start
+    summary.fps = n / summary.seconds if summary.seconds > 0 else 0.0
+    summary.mean_timings = {k: v / n for k, v in sums.items()}
+    return summary
+
+
+def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, progress, summary, counts, sums):
     prev_pose: Pose | None = None
     history: list[float] = []
-    it = iter(video)
     frame = first_frame
     n = 0
     while True:
         t_io = time.perf_counter()
         try:
-            views = next(it)
+            greys, t_prep = next(reader)
         except StopIteration:
             break
         t_io = time.perf_counter() - t_io
         tg = time.perf_counter()
-        tracker.load(views)
+        tracker.load_grey(greys)
         t_grad = time.perf_counter() - tg
         if n == 0:
             tracker.advance()
@@ -530,6 +646,7 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
             res.timings["gradients"] = 1e3 * t_grad
             extra = res.extra()
             timings = res.timings
+        timings["decode"] = 1e3 * t_prep   # in the reader thread, overlapped with the solve
         tw = time.perf_counter()
         if sink is not None:
             timings["io"] = 1e3 * t_io
@@ -545,11 +662,4 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
         n += 1
         if progress is not None:
             progress(n)
-    if n == 0:
-        raise TrackingError("the video has no frames to track")
-    summary.frames = n
-    summary.status_counts = counts
-    summary.seconds = time.perf_counter() - t_start
-    summary.fps = n / summary.seconds if summary.seconds > 0 else 0.0
-    summary.mean_timings = {k: v / n for k, v in sums.items()}
-    return summary
+    return n

@@ -84,3 +84,14 @@ def test_undistorter_removes_distortion():
 def test_bilinear_sampler():
     img = np.arange(12.0).reshape(3, 4).astype(np.float32)
     np.testing.assert_allclose(bilinear(img, np.array([1.0, 2.5]), np.array([1.0, 0.5])), [5.0, 4.5])
+
+
+def test_gradient_stack_equals_gradients(rng):
+    from mvtrack.imageops import gradient_stack
+
+    img = rng.uniform(0, 255, (31, 45)).astype(np.float32)
+    st = gradient_stack(img)
+    gx, gy = gradients(img)
+    np.testing.assert_array_equal(st[:, :, 0], img)
+    np.testing.assert_allclose(st[:, :, 1], gx, atol=1e-4)
+    np.testing.assert_allclose(st[:, :, 2], gy, atol=1e-4)

@@ -170,3 +170,8 @@ def test_track_cli_quad_video_with_camera_subset(mesh_sequence, tmp_path):
                                "--body", default_body_path(), "--init", str(tmp_path / "init.jsonl"),
                                "--cameras", "cam9", "-o", "-"])
     assert res.exit_code == 2 and "cam9" in res.output
+
+
+def test_fast_forward_kinematics_equals_kinematics(body, rng):
+    pose = apply_increment(body, rest_pose(body), rng.normal(0, 0.7, body.layout.n))
+    np.testing.assert_allclose(PoseMath(body).fk(pose), forward_kinematics(body, pose), atol=1e-13)
