@@ -39,6 +39,7 @@ from .errors import InputError, TrackingError
 from .imageops import Undistorter, gradient_stack, half, level_camera, max_levels, to_grey
 from .kinematics import Pose, increment_between, pose_from_world
 from .posefile import PoseFrame
+from .resume import as_written
 from .solver import SolverOptions, check_system, solve_increment
 
 log = logging.getLogger(__name__)
@@ -554,7 +555,7 @@ class TrackSummary:
 
 
 def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = TrackOptions(), sink=None,
-          first_frame: int = 0, renderer=None, progress=None) -> TrackSummary:
+          first_frame: int = 0, renderer=None, progress=None, resume=None) -> TrackSummary:
     """Track ``body`` through ``video`` from the initial pose ``init_T``.
 
     Args:
@@ -569,9 +570,12 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
         first_frame: frame index of the video's first frame (for numbering and time).
         renderer: optional renderer for the pinhole cameras (see :class:`Tracker`).
         progress: optional callable ``progress(n_frames_done)``.
+        resume: a :class:`mvtrack.resume.ResumeState` read back from an interrupted run's
+            output: ``init_T`` is its last frame (``first_frame``), the video's first frame
+            is that frame's image and is not written again (see :mod:`mvtrack.resume`).
 
     Returns:
-        :class:`TrackSummary`.
+        :class:`TrackSummary` (``frames``: frames written).
     """
     init_T = np.asarray(init_T, float)
     if init_T.shape != (len(body.parts), 4, 4):
@@ -586,11 +590,13 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
     reader = _Prefetch(video, tracker.prepare)
     try:
         n = _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, progress, summary,
-                        counts, sums)
+                        counts, sums, resume)
     finally:
         reader.close()
     if n == 0:
         raise TrackingError("the video has no frames to track")
+    if resume is not None:  # the reference frame was not written again
+        n -= 1
     summary.frames = n
     summary.status_counts = counts
     summary.seconds = time.perf_counter() - t_start
@@ -599,9 +605,15 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
     return summary
 
 
-def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, progress, summary, counts, sums):
+def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, progress, summary, counts, sums,
+                resume=None):
+    # Everything carried from frame to frame is what the output holds (mvtrack.resume):
+    # the written poses, the written residuals of ok frames, the last status.
     prev_pose: Pose | None = None
     history: list[float] = []
+    if resume is not None:
+        prev_pose = None if resume.T_prev is None else pose_from_world(body, resume.T_prev)
+        history = list(resume.history)
     frame = first_frame
     n = 0
     while True:
@@ -616,6 +628,10 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
         t_grad = time.perf_counter() - tg
         if n == 0:
             tracker.advance()
+            if resume is not None:  # the reference frame of a resumed run is already written
+                frame += 1
+                n += 1
+                continue
             status, extra = STATUS_OK, {"residual": 0.0, "n_equations": 0, "iterations": 0, "init": True}
             timings = {"gradients": 1e3 * t_grad}
         else:
@@ -623,6 +639,7 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
             T_ref = tracker.math.fk(pose)
             renders = tracker.renderer.render_all(T_ref)
             t_render = time.perf_counter() - tr
+            tracker.rng = np.random.default_rng([options.seed, frame])  # per frame (resume)
             delta_pred = None
             if options.predict and prev_pose is not None:
                 delta_pred = options.predict_damping * increment_between(body, prev_pose, pose)
@@ -638,7 +655,7 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
                 res.status = STATUS_LOST
                 res.flags = sorted(set(res.flags) | {"residual_high"})
             if res.status == STATUS_OK:
-                history = (history + [res.residual])[-RESIDUAL_HISTORY:]
+                history = (history + [round(res.residual, 4)])[-RESIDUAL_HISTORY:]  # as written
             prev_pose, pose = pose, new_pose
             tracker.advance()
             status = res.status
@@ -648,10 +665,12 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
             timings = res.timings
         timings["decode"] = 1e3 * t_prep   # in the reader thread, overlapped with the solve
         tw = time.perf_counter()
+        T_out = tracker.math.fk(pose)
         if sink is not None:
             timings["io"] = 1e3 * t_io
             extra["timings"] = {k: round(v, 3) for k, v in timings.items()}
-            sink.write(PoseFrame.from_T(frame, frame / fps, status, body, tracker.math.fk(pose), extra))
+            sink.write(PoseFrame.from_T(frame, frame / fps, status, body, T_out, extra))
+        pose = pose_from_world(body, as_written(T_out))  # continue from the pose as written (resume)
         timings["io"] = 1e3 * (t_io + time.perf_counter() - tw)
         for k, v in timings.items():
             sums[k] = sums.get(k, 0.0) + v

@@ -1,0 +1,151 @@
+"""Continue an interrupted ``mvtrack track`` run (``--resume``) with the same result.
+
+``track`` streams one pose line per frame (flushed), so a crash, a SIGKILL or
+a power cut leaves a valid prefix of the output, possibly followed by one cut
+line. :func:`load_state` cuts that line off and reads back what the tracker
+carries from frame to frame; ``track(..., resume=state)`` then re-opens the
+video at the last complete frame (as the reference image, not written again)
+and appends the rest.
+
+Determinism contract (what makes a resumed run equal an uninterrupted one,
+bit for bit, on the same machine and software):
+
+- The tracker's state between frames is exactly what the output holds: after
+  writing a frame, the tracker continues from the pose *as written*
+  (:func:`as_written`: the file's 10-decimal rounding and the reader's
+  re-orthonormalisation), never from the unrounded pose in memory.
+- The motion prediction uses the last two written poses; the residual history
+  of the loss test is the written ``residual`` of the last ok frames
+  (:data:`mvtrack.tracker.RESIDUAL_HISTORY` of them, the initial line
+  excluded); the loss state is the status of the last written frame (a frame
+  not ok is followed by ``lost`` frames until a recovery).
+- Random point subsets (``max_points``) are seeded per frame from
+  ``(seed, frame)``, not from a generator that runs through the sequence.
+- Nothing else is carried: the reference image is the video frame itself
+  (decoded again; lossless or not, decoding is deterministic), the numba
+  kernels are serial and the options are the command line's.
+
+A resume with other options (iterations, levels, cameras, ...) than the
+interrupted run is the user's choice; it is not detectable from the file and
+gives a different continuation.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError, OutputError
+from .posefile import STATUS_OK, PoseReader, truncate_to_complete
+from .rotations import make_T, orthonormalize
+
+log = logging.getLogger(__name__)
+
+#: Decimals of the transforms in a pose file (``PoseFrame.to_json``).
+FILE_DECIMALS = 10
+#: Largest difference (m, or rotation-matrix entries) between the first line of
+#: an output being resumed and the initial pose: beyond it the output belongs to
+#: another run.
+INIT_MATCH_TOL = 1e-6
+
+
+def as_written(T_world_part: np.ndarray) -> np.ndarray:
+    """(P, 4, 4) transforms exactly as a pose file gives them back when read.
+
+    Equal, bit for bit, to ``PoseReader`` of ``PoseFrame.to_json`` (tested):
+    entries rounded to :data:`FILE_DECIMALS` decimals, rotations
+    re-orthonormalised by the reader.
+    """
+    T = np.asarray(T_world_part, float)
+    out = np.empty_like(T)
+    for j in range(len(T)):
+        R = np.array(np.round(T[j, :3, :3], FILE_DECIMALS).tolist())
+        t = np.array(np.round(T[j, :3, 3], FILE_DECIMALS).tolist())
+        out[j] = make_T(orthonormalize(R), t)
+    return out
+
+
+@dataclass
+class ResumeState:
+    """What a resumed ``track`` continues from (read back from its output).
+
+    Attributes:
+        frame: the last complete frame of the output (the new run's reference frame).
+        n_written: complete frames in the output.
+        T: (P, 4, 4) its pose, as written.
+        T_prev: (P, 4, 4) the pose of the frame before it, or None (for the prediction).
+        history: written residuals of the last ok tracked frames (oldest first).
+        lost: the last frame is not ok (the following frames stay lost until recovered).
+        truncated: characters of a cut-off last line that were removed.
+    """
+
+    frame: int
+    n_written: int
+    T: np.ndarray
+    T_prev: np.ndarray | None
+    history: list
+    lost: bool
+    truncated: int = 0
+
+
+def load_state(path: str | os.PathLike, body, start: int, history_len: int | None = None,
+               init_T: np.ndarray | None = None) -> ResumeState | None:
+    """Prepare an existing ``track`` output for appending; None if it has no complete frame.
+
+    Cuts a partial last line off the file (a crash mid-write), checks that its
+    frames are ``start, start+1, ...`` without gaps and, if ``init_T`` is given,
+    that its first line is that initial pose.
+
+    Raises:
+        InputError: the file is not a pose file of this body, or its frames are not
+            consecutive from ``start``, or it starts from another initial pose.
+        OutputError: the file cannot be read or cut.
+    """
+    from .tracker import RESIDUAL_HISTORY
+
+    path = os.fspath(path)
+    if history_len is None:
+        history_len = RESIDUAL_HISTORY
+    if not os.path.exists(path):
+        return None
+    if os.path.isdir(path):
+        raise OutputError(f"{path}: is a folder, not a pose file")
+    try:
+        size = os.path.getsize(path)
+        truncate_to_complete(path)
+        cut = size - os.path.getsize(path)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot resume: {exc.strerror}") from None
+    if cut:
+        log.warning("%s: removed a cut-off last line (%d bytes) before resuming", path, cut)
+    reader = PoseReader(path, strict=True)
+    last = prev = None
+    history: deque = deque(maxlen=history_len)
+    n = 0
+    for f in reader:
+        want = start + n
+        if f.frame != want:
+            what = "first frame" if n == 0 else f"line {n + 1}"
+            raise InputError(f"{path}: cannot resume: {what} is frame {f.frame}, expected frame {want} "
+                             f"(an output of track --start {start}?)")
+        if n == 0 and init_T is not None:
+            T0 = f.T_array(body, path)
+            if np.abs(T0 - as_written(init_T)).max() > INIT_MATCH_TOL:
+                raise InputError(f"{path}: cannot resume: its first frame is not the initial pose given "
+                                 f"by --init (an output of another run?)")
+        if f.ok and not f.extra.get("init", False):
+            r = f.extra.get("residual")
+            if not isinstance(r, (int, float)) or isinstance(r, bool):
+                raise InputError(f"{path}: line {n + 1}: cannot resume: no residual (not a track output)")
+            history.append(float(r))
+        prev, last = last, f
+        n += 1
+    if last is None:
+        return None
+    return ResumeState(frame=last.frame, n_written=n, T=last.T_array(body, path),
+                       T_prev=None if prev is None else prev.T_array(body, path), history=list(history),
+                       lost=last.status != STATUS_OK, truncated=cut)
