@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError, OutputError
+from .kinematics import forward_kinematics, pose_from_world
 from .posefile import STATUS_OK, PoseReader, truncate_to_complete
 from .rotations import make_T, orthonormalize
 
@@ -133,8 +134,9 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
             raise InputError(f"{path}: cannot resume: {what} is frame {f.frame}, expected frame {want} "
                              f"(an output of track --start {start}?)")
         if n == 0 and init_T is not None:
-            T0 = f.T_array(body, path)
-            if np.abs(T0 - as_written(init_T)).max() > INIT_MATCH_TOL:
+            # the tracker writes the initial pose through its joints (child origins from the body)
+            T_init = forward_kinematics(body, pose_from_world(body, np.asarray(init_T, float)))
+            if np.abs(f.T_array(body, path) - T_init).max() > INIT_MATCH_TOL:
                 raise InputError(f"{path}: cannot resume: its first frame is not the initial pose given "
                                  f"by --init (an output of another run?)")
         if f.ok and not f.extra.get("init", False):

@@ -46,8 +46,11 @@ def _camera_subset(rig, cameras: str | None):
 @click.option("--joint-limits/--no-joint-limits", default=None, help="Soft joint-angle limits [default: on].")
 @click.option("--backend", type=click.Choice(["numba", "pyrender", "egl", "osmesa", "auto"]), default="numba",
               show_default=True, help="Renderer of the model's region and depth images.")
+@click.option("--resume", is_flag=True,
+              help="Continue an interrupted run: keep the complete frames of the output (-o), append the "
+                   "rest (same result as an uninterrupted run with the same options).")
 def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, frames, iterations, levels,
-              robust, predict, joint_limits, backend):
+              robust, predict, joint_limits, backend, resume):
     """Track the body through the VIDEO(s) of the RIG from an initial pose.
 
     VIDEO is one quad video (layout quad) or one video per camera in rig order
@@ -64,6 +67,8 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
     from ..tracker import TrackOptions, track
     from ..video import open_video
 
+    if resume and output == "-":
+        raise click.UsageError("--resume continues an output file; it cannot be used with -o -")
     rig = load_rig(rig_path)
     body = load_body(body_path)
     sub, idx = _camera_subset(rig, cameras)
@@ -86,17 +91,40 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
     changes = {k: v for k, v in dict(iterations=iterations, levels=levels, robust=robust, predict=predict,
                                       joint_limits=joint_limits).items() if v is not None}
     opts = replace(opts, **changes)
-    video = open_video(sub, paths, start=start, max_frames=frames)
-    total = video.n_frames
+    state = None
+    if resume:
+        from ..resume import load_state
+
+        state = load_state(output, body, start, init_T=init_T)
+        if state is None:
+            log.info("%s: no complete frame to resume from; tracking from the start", output)
+    if state is None:
+        video = open_video(sub, paths, start=start, max_frames=frames)
+        total = video.n_frames
+    else:
+        if frames is not None and state.n_written >= frames:
+            log.info("%s: already complete (%d frames)", output, state.n_written)
+            return
+        # the last complete frame is the reference image of the first new frame
+        video = open_video(sub, paths, start=state.frame,
+                           max_frames=None if frames is None else frames - state.n_written + 1)
+        total = None if video.n_frames is None else video.n_frames - 1
+        if total == 0:
+            video.close()
+            log.info("%s: already complete (%d frames, the video ends at frame %d)", output,
+                     state.n_written, state.frame)
+            return
+        log.info("%s: resuming after frame %d (%d frames kept)", output, state.frame, state.n_written)
+        init_T, start = state.T, state.frame
     bar = None
     if progress_enabled():
         from tqdm import tqdm
 
         bar = tqdm(total=total, unit="frame", desc="track", leave=False, dynamic_ncols=True)
-    with PoseWriter(output) as sink:
+    with PoseWriter(output, append=state is not None) as sink:
         try:
             summary = track(sub, body, video, init_T, opts, sink, first_frame=start,
-                            progress=(lambda n: bar.update(1)) if bar is not None else None)
+                            progress=(lambda n: bar.update(1)) if bar is not None else None, resume=state)
         finally:
             if bar is not None:
                 bar.close()
