@@ -75,6 +75,14 @@ LOST_RESIDUAL_RATIO = 3.0
 RESIDUAL_HISTORY = 30
 #: Damped-velocity factor of the motion prediction (measured; see README).
 PREDICT_DAMPING = 0.7
+#: A pose jump (the frame is 'diverged'): motion within one frame faster than a human body moves:
+#: root speed (m/s), and rotation speed (rad/s) of the root or of any part relative to its parent
+#: (fast kicks and punches: hands and feet 10-12 m/s, knee and elbow extension about 35 rad/s).
+MAX_ROOT_SPEED = 12.0
+MAX_ROTATION_SPEED = 60.0
+#: A view whose grey levels (every 4th pixel) have a standard deviation below this is blank (a
+#: camera that went black or white); it is left out of the frame pairs it is in, flagged.
+BLANK_STD = 2.0
 
 STATUS_OK, STATUS_LOST, STATUS_DIVERGED = "ok", "lost", "diverged"
 
@@ -279,6 +287,9 @@ class Tracker:
         self.robust_k = options.robust_k if options.robust_k is not None else ROBUST_K[options.robust]
         self.rng = np.random.default_rng(options.seed)
         self._limits = self._joint_limit_table()
+        #: views left out of the current frame pair (index -> why) and their flags; see check_views
+        self.skip: dict[int, str] = {}
+        self.view_flags: set[str] = set()
 
     # ---- images ----------------------------------------------------------------
     def prepare(self, views) -> list[np.ndarray]:
@@ -296,6 +307,29 @@ class Tracker:
     def load(self, views) -> None:
         """Undistort and pyramid a frame's views into the 'next' buffer."""
         self.load_grey(self.prepare(views))
+
+    def check_views(self) -> dict[int, str]:
+        """Find the views unusable for the current frame pair (sets ``skip`` and ``view_flags``).
+
+        A view is ``blank`` when its reference or next image is flat (a camera that went
+        black), ``frozen`` when its image did not change at all while other views did (a
+        stalled camera repeating its frame). Frames whose views are all unchanged are flagged
+        ``duplicate_frame`` (a still scene, or a capture that repeated the whole frame).
+        """
+        ref, nxt = self.ref_images, self.next_images
+        skip = {vi: "blank" for vi in range(len(ref))
+                if ref[vi].stacks[0][::4, ::4, 0].std() < BLANK_STD
+                or nxt[vi].stacks[0][::4, ::4, 0].std() < BLANK_STD}
+        same = [vi for vi in range(len(ref)) if vi not in skip
+                and np.array_equal(ref[vi].stacks[0][:, :, 0], nxt[vi].stacks[0][:, :, 0])]
+        flags = set()
+        if same and len(same) == len(ref) - len(skip):
+            flags.add("duplicate_frame")
+        else:
+            skip.update({vi: "frozen" for vi in same})
+        self.skip = skip
+        self.view_flags = flags | {f"{why}:{self.cameras[vi].name}" for vi, why in skip.items()}
+        return skip
 
     def advance(self) -> None:
         """The 'next' frame becomes the reference frame."""
@@ -355,6 +389,8 @@ class Tracker:
 
     def _pass(self, pts_level, lev: int, T: np.ndarray, robust_c: float, do_matrix: bool) -> None:
         for vi, pts in enumerate(pts_level):
+            if vi in self.skip:
+                continue
             eq.accumulate(self.ne, pts, T, self.T_cam_world[vi], self.next_images[vi].cameras[lev].K,
                           self.next_images[vi].stacks[lev], self.kind, robust_c, self.resid[vi][lev],
                           do_matrix)
@@ -403,20 +439,32 @@ class Tracker:
         self._pass([p[0] for p in pts], 0, T_ref, 1.0, False)
         rms_start = ne.rms
         pose = pose_ref if delta_pred is None else self.math.apply(pose_ref, delta_pred)
-        flags: set[str] = set()
+        flags: set[str] = set(self.view_flags)
+        seen = np.zeros(len(self.body.parts), np.int64)  # model points per part in the used views
+        for vi, p in enumerate(pts):
+            if vi not in self.skip:
+                seen += np.diff(p[0].part_start)
+        flags.update(f"unseen:{part.name}" for j, part in enumerate(self.body.parts) if part.dof and not seen[j])
         n_it = 0
         cond = float("nan")
         failed = False
         H_last = None
+        prev_sizes = None
         for lev in reversed(range(self.levels)):
             level_pts = [p[lev] for p in pts]
-            sizes = [(vi, lev, p.n) for vi, p in enumerate(level_pts)]
+            sizes = [(vi, lev, p.n) for vi, p in enumerate(level_pts) if vi not in self.skip]
             T = self.math.fk(pose)
-            robust_c = 1.0
-            if self.kind != eq.ROBUST_NONE:
+            if self.kind == eq.ROBUST_NONE:
+                robust_c = 1.0
+            elif prev_sizes is None:
+                # coarsest level: a residual pass for the robust scale
                 ne.reset()
                 self._pass(level_pts, lev, T, 1.0, False)
                 robust_c = self._robust_c(sizes)
+            else:
+                # finer levels: the scale of the coarser level's last residuals (no extra pass)
+                robust_c = self._robust_c(prev_sizes)
+            prev_sizes = sizes
             for it in range(iters):
                 ne.reset()
                 self._pass(level_pts, lev, T, robust_c, True)
@@ -482,6 +530,19 @@ class Tracker:
 
 # ---------------------------------------------------------------------------
 # the loop
+
+
+def pose_jump(pose_a: Pose, pose_b: Pose, fps: float) -> bool:
+    """True when going from ``pose_a`` to ``pose_b`` in one frame is faster than a body moves.
+
+    See :data:`MAX_ROOT_SPEED` and :data:`MAX_ROTATION_SPEED`.
+    """
+    dt = 1.0 / float(fps)
+    if float(np.linalg.norm(pose_b.t_root - pose_a.t_root)) > MAX_ROOT_SPEED * dt:
+        return True
+    tr = np.einsum("pji,pji->p", pose_a.R_local, pose_b.R_local)  # trace(R_a^T R_b)
+    ang = np.arccos(np.clip((tr - 1.0) * 0.5, -1.0, 1.0))
+    return bool(ang.max() > MAX_ROTATION_SPEED * dt)
 
 
 #: Frames decoded ahead by the reader thread (decoding overlaps the solve).
@@ -611,9 +672,10 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
     # the written poses, the written residuals of ok frames, the last status.
     prev_pose: Pose | None = None
     history: list[float] = []
+    lost = False  # a frame was not ok: the following ones are lost until recovered
     if resume is not None:
         prev_pose = None if resume.T_prev is None else pose_from_world(body, resume.T_prev)
-        history = list(resume.history)
+        history, lost = list(resume.history), resume.lost
     frame = first_frame
     n = 0
     while True:
@@ -643,6 +705,7 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
             delta_pred = None
             if options.predict and prev_pose is not None:
                 delta_pred = options.predict_damping * increment_between(body, prev_pose, pose)
+            tracker.check_views()
             new_pose, res = tracker.solve_frame(pose, renders, delta_pred)
             if res.status == STATUS_DIVERGED and delta_pred is not None:
                 # the prediction may have thrown the solve off: retry from the reference pose
@@ -654,6 +717,15 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
                     res.residual > LOST_RESIDUAL_RATIO * max(float(np.median(history)), MIN_SIGMA):
                 res.status = STATUS_LOST
                 res.flags = sorted(set(res.flags) | {"residual_high"})
+            if res.status == STATUS_OK and pose_jump(pose, new_pose, fps):
+                res.status = STATUS_DIVERGED
+                res.flags = sorted(set(res.flags) | {"pose_jump"})
+            if lost and res.status == STATUS_OK:
+                # a frame-to-frame residual cannot tell a re-acquired body from a model resting on the
+                # background: without a recovery (a key-frame re-fit), frames after a loss stay lost
+                res.status = STATUS_LOST
+                res.flags = sorted(set(res.flags) | {"after_loss"})
+            lost = res.status != STATUS_OK
             if res.status == STATUS_OK:
                 history = (history + [round(res.residual, 4)])[-RESIDUAL_HISTORY:]  # as written
             prev_pose, pose = pose, new_pose
