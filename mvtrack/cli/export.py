@@ -18,8 +18,8 @@ def resolve_fps(fps: float | None, rig_path: str | None, frames):
     from ..export import peek_fps
 
     if fps is not None:
-        if not fps > 0:
-            raise click.BadParameter(f"expected a positive number, got {fps}", param_hint="--fps")
+        if not 0 < fps < float("inf"):
+            raise click.BadParameter(f"expected a positive finite number, got {fps}", param_hint="--fps")
         return fps, frames
     if rig_path is not None:
         from ..rig import load_rig

@@ -40,8 +40,8 @@ def plot_cmd(poses, truth, body_path, fps, size, output):
     from ..plot import plot_poses
     from ..posefile import PoseReader
 
-    if fps is not None and not fps > 0:
-        raise click.BadParameter(f"expected a positive number, got {fps}", param_hint="--fps")
+    if fps is not None and not 0 < fps < float("inf"):
+        raise click.BadParameter(f"expected a positive finite number, got {fps}", param_hint="--fps")
     body = load_body(body_path)
     reader = PoseReader(poses)
     truth_reader = PoseReader(truth) if truth else None
