@@ -62,6 +62,9 @@ FPS_WARN_REL = 1e-3
 def _cv2():
     import cv2
 
+    # OpenCV's own warnings ("can't be used to capture by name") would add lines to the
+    # one-line VideoError a user sees
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
     return cv2
 
 
