@@ -157,6 +157,9 @@ def evaluate(body: Body, estimate, truth, threshold: float = DEFAULT_THRESHOLD,
         Tt = t.T_array(body, source_truth)
         jm, jx, mm, mx, ang = frame_errors(body, Te, Tt)
         frames.append(FrameErrors(f.frame, f.status, jm, jx, mm, mx, ang))
+    for src, ids in ((source_est, est_ids), (source_truth, truth_by)):
+        if not ids:
+            raise InputError(f"{src}: no complete pose line in the file")
     if not frames:
         raise InputError(f"{source_est} and {source_truth} have no frame in common "
                          f"(estimate frames {min(est_ids, default='-')}..{max(est_ids, default='-')}, "
