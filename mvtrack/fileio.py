@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import tempfile
 from typing import IO, Iterator
 
@@ -19,27 +20,59 @@ def ensure_parent(path: str | os.PathLike) -> None:
         raise OutputError(f"{parent}: cannot create output folder: {exc.strerror}") from None
 
 
+def output_target(path: str | os.PathLike) -> tuple[str, bool]:
+    """Where an output named ``path`` goes: ``(file to replace atomically, False)``, or
+    ``(path, True)`` for an existing file that is not a regular file (``/dev/null``, a FIFO),
+    which is written in place: renaming a temporary file over it would replace the device.
+
+    A symbolic link to a file is followed (the link stays, its target is replaced).
+    OutputError when ``path`` is a folder.
+    """
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        raise OutputError(f"{path}: is a folder, expected a file name")
+    if os.path.exists(path) and not os.path.isfile(path):
+        return path, True
+    return (os.path.realpath(path) if os.path.islink(path) else path), False
+
+
 @contextlib.contextmanager
 def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
     """Open a temporary file beside ``path``; on success rename it over ``path``.
 
     On any exception the temporary file is removed and ``path`` is untouched,
-    so a crash never leaves a half-written output.
+    so a crash never leaves a half-written output. A device or FIFO (see
+    :func:`output_target`) is written directly.
     """
     path = os.fspath(path)
-    ensure_parent(path)
-    folder = os.path.dirname(os.path.abspath(path))
+    target, in_place = output_target(path)
+    kwargs = {} if "b" in mode else {"encoding": "utf-8", "newline": "\n"}
+    if in_place:
+        try:
+            fh = open(path, mode, **kwargs)
+        except OSError as exc:
+            raise OutputError(f"{path}: cannot write: {exc.strerror}") from None
+        with fh:
+            yield fh
+        return
+    ensure_parent(target)
+    folder = os.path.dirname(os.path.abspath(target))
     try:
-        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(target) + ".", suffix=".tmp", dir=folder)
     except OSError as exc:
         raise OutputError(f"{path}: cannot write: {exc.strerror}") from None
     try:
-        kwargs = {} if "b" in mode else {"encoding": "utf-8", "newline": "\n"}
         with os.fdopen(fd, mode, **kwargs) as fh:
             yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
+            try:
+                fh.flush()
+                os.fsync(fh.fileno())
+            except OSError as exc:
+                raise OutputError(f"{path}: cannot write: {exc.strerror}") from None
+        try:
+            os.replace(tmp, target)
+        except OSError as exc:
+            raise OutputError(f"{path}: cannot write: {exc.strerror}") from None
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
@@ -63,9 +96,11 @@ def atomic_tmp_path(path: str | os.PathLike, suffix: str = "") -> str:
     pair with :func:`commit_tmp` or remove on failure.
     """
     path = os.fspath(path)
-    ensure_parent(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    base, ext = os.path.splitext(os.path.basename(path))
+    target, in_place = output_target(path)
+    if not in_place:
+        ensure_parent(target)
+    folder = tempfile.gettempdir() if in_place else os.path.dirname(os.path.abspath(target))
+    base, ext = os.path.splitext(os.path.basename(target))
     try:
         fd, tmp = tempfile.mkstemp(prefix="." + base + ".", suffix=".tmp" + (suffix or ext), dir=folder)
     except OSError as exc:
@@ -75,8 +110,19 @@ def atomic_tmp_path(path: str | os.PathLike, suffix: str = "") -> str:
 
 
 def commit_tmp(tmp: str, path: str | os.PathLike) -> None:
+    """Rename ``tmp`` over ``path`` (a device or FIFO: copy into it); OutputError on failure."""
     try:
-        os.replace(tmp, os.fspath(path))
+        target, in_place = output_target(path)
+        if in_place:
+            with open(tmp, "rb") as src, open(target, "wb") as dst:
+                shutil.copyfileobj(src, dst)
+            os.unlink(tmp)
+        else:
+            os.replace(tmp, target)
+    except OutputError:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
     except OSError as exc:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
