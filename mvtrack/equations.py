@@ -318,6 +318,7 @@ def _accumulate_kernel(p_part, ref, wstat, part_start, T_world_part, R_cw, t_cw,
         s1 = part_start[j + 1]
         if s1 <= s0:
             continue
+        cj = robust_c[j]
         # T_cam_part = T_cam_world T_world_part, and R_world_part for the moment arm
         Rw = T_world_part[j]
         r00 = R_cw[0, 0] * Rw[0, 0] + R_cw[0, 1] * Rw[1, 0] + R_cw[0, 2] * Rw[2, 0]
@@ -371,7 +372,7 @@ def _accumulate_kernel(p_part, ref, wstat, part_start, T_world_part, R_cw, t_cw,
             resid[k] = r
             n_valid += 1
             ssr += r * r
-            om = wstat[k] * _robust_weight(robust_kind, robust_c, r)
+            om = wstat[k] * _robust_weight(robust_kind, cj, r)
             wssr += om * r * r
             wsum += om
             if not do_matrix or om == 0.0:
@@ -579,7 +580,7 @@ class NormalEquations:
 
 
 def accumulate(ne: NormalEquations, pts: PointSet, T_world_part: np.ndarray, T_cam_world: np.ndarray,
-               K: np.ndarray, stack: np.ndarray, robust_kind: int, robust_c: float,
+               K: np.ndarray, stack: np.ndarray, robust_kind: int, robust_c,
                resid: np.ndarray, do_matrix: bool = True) -> None:
     """Add one view's brightness-constancy equations to ``ne`` (fused numba pass).
 
@@ -589,15 +590,25 @@ def accumulate(ne: NormalEquations, pts: PointSet, T_world_part: np.ndarray, T_c
         T_cam_world: (4, 4) of the view.
         K: (3, 3) pinhole intrinsics of the level.
         stack: (h, w, 3) float32: next image, its x and y gradients.
-        robust_kind, robust_c: ``ROBUST_*`` and its threshold (grey levels).
+        robust_kind, robust_c: ``ROBUST_*`` and its threshold (grey levels): a
+            number, or (P,) one per part.
         resid: (>= N,) float64 output, the residual of each point (NaN where
             the point left the image).
         do_matrix: False computes residuals and stats only.
     """
     _accumulate_kernel(pts.p_part, pts.ref, pts.weight, pts.part_start, T_world_part,
                        T_cam_world[:3, :3], T_cam_world[:3, 3], float(K[0, 0]), float(K[1, 1]),
-                       float(K[0, 2]), float(K[1, 2]), stack, int(robust_kind), float(robust_c),
+                       float(K[0, 2]), float(K[1, 2]), stack, int(robust_kind), _per_part(robust_c, len(pts.part_start) - 1),
                        bool(do_matrix), ne.M, ne.v, ne.stats, resid)
+
+
+def _per_part(c, P: int) -> np.ndarray:
+    a = np.asarray(c, dtype=np.float64)
+    if a.ndim == 0:
+        return np.full(P, float(a))
+    if a.shape != (P,):
+        raise ValueError(f"robust_c: expected a number or ({P},), got shape {a.shape}")
+    return np.ascontiguousarray(a)
 
 
 def make_stack(image: np.ndarray, gx: np.ndarray, gy: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -676,10 +687,11 @@ def reference_rows(cols: Columns, pts: PointSet, T_world_part: np.ndarray, T_cam
 def reference_normal_equations(cols: Columns, pts: PointSet, T_world_part: np.ndarray,
                                T_cam_world: np.ndarray, K: np.ndarray, image: np.ndarray,
                                gx: np.ndarray, gy: np.ndarray, robust_kind: int = ROBUST_NONE,
-                               robust_c: float = 1.0):
+                               robust_c=1.0):
     """Numpy reference of one view's normal equations: ((n, n) H, (n,) g, (N,) residuals)."""
     A, r, valid = reference_rows(cols, pts, T_world_part, T_cam_world, K, image, gx, gy)
-    om = pts.weight[valid] * robust_weights(robust_kind, robust_c, r)
+    c = _per_part(robust_c, len(pts.part_start) - 1)[pts.part[valid]]
+    om = pts.weight[valid] * robust_weights(robust_kind, c, r)
     As = A * np.sqrt(om)[:, None]
     H = As.T @ As          # symmetric rank-k update (BLAS syrk)
     g = A.T @ (om * -r)

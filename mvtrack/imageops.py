@@ -33,6 +33,9 @@ from .camera import Camera
 #: each halving; 1.0 suppresses aliasing of the 2x2 average without washing out texture.
 PYRAMID_SIGMA = 1.0
 
+#: Taps of that blur (5 = +-2 sigma; a wider kernel changes the levels by < 1 grey level and costs 2x).
+PYRAMID_TAPS = 5
+
 #: Smallest side (pixels) a pyramid level may have; coarser levels are not built.
 MIN_LEVEL_SIDE = 16
 
@@ -116,7 +119,8 @@ def gradient_stack(image: np.ndarray, out: np.ndarray | None = None) -> np.ndarr
 def half(image: np.ndarray, sigma: float = PYRAMID_SIGMA) -> np.ndarray:
     """One pyramid step: blur, crop to even size, 2x2 average. (H, W) -> (H//2, W//2)."""
     h, w = image.shape[:2]
-    blurred = cv2.GaussianBlur(image, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE) if sigma > 0 else image
+    blurred = (cv2.GaussianBlur(image, (PYRAMID_TAPS, PYRAMID_TAPS), sigma, borderType=cv2.BORDER_REPLICATE)
+               if sigma > 0 else image)
     blurred = blurred[: h - h % 2, : w - w % 2]
     return cv2.resize(blurred, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
 

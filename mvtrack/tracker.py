@@ -97,6 +97,8 @@ class TrackOptions:
         robust: ``huber`` | ``tukey`` | ``none``.
         robust_k: threshold of the robust function in units of the MAD scale
             (None: the standard constant of the function).
+        per_part_scale: one robust scale per part (a fast limb's residuals are
+            not discounted against a still torso's).
         predict: start each frame from a damped constant-velocity prediction.
         predict_damping: fraction of the last frame's motion predicted.
         joint_limits: soft limits on each part's rotation from its parent.
@@ -111,6 +113,7 @@ class TrackOptions:
     levels: int = 3
     robust: str = "huber"
     robust_k: float | None = None
+    per_part_scale: bool = True
     predict: bool = True
     predict_damping: float = PREDICT_DAMPING
     joint_limits: bool = True
@@ -378,14 +381,32 @@ class Tracker:
         return n
 
     # ---- the frame solve -------------------------------------------------------------
-    def _robust_c(self, n_views_pts) -> float:
+    def _robust_c(self, n_views_pts):
+        """Robust thresholds from the last residuals: a number, or (P,) per part (``per_part_scale``)."""
         if self.kind == eq.ROBUST_NONE:
             return 1.0
-        parts = [self.resid[vi][lev][:n:SCALE_SUBSAMPLE] for vi, lev, n in n_views_pts]
-        r = np.concatenate(parts) if parts else np.zeros(0)
-        r = np.abs(r[np.isfinite(r)])
-        sigma = MAD_TO_SIGMA * float(np.median(r)) if r.size else MIN_SIGMA
-        return self.robust_k * max(sigma, MIN_SIGMA)
+        if not self.options.per_part_scale:
+            parts = [self.resid[vi][lev][:n:SCALE_SUBSAMPLE] for vi, lev, n in n_views_pts]
+            r = np.concatenate(parts) if parts else np.zeros(0)
+            r = np.abs(r[np.isfinite(r)])
+            sigma = MAD_TO_SIGMA * float(np.median(r)) if r.size else MIN_SIGMA
+            return self.robust_k * max(sigma, MIN_SIGMA)
+        P = len(self.body.parts)
+        chunks: list[list[np.ndarray]] = [[] for _ in range(P)]
+        for vi, lev, n in n_views_pts:
+            ps = self._level_starts[vi][lev]
+            res = self.resid[vi][lev]
+            for j in range(P):
+                if ps[j + 1] > ps[j]:
+                    chunks[j].append(res[ps[j]:ps[j + 1]])
+        out = np.full(P, self.robust_k * MIN_SIGMA)
+        for j in range(P):
+            if chunks[j]:
+                r = np.concatenate(chunks[j])
+                r = np.abs(r[np.isfinite(r)])
+                if r.size:
+                    out[j] = self.robust_k * max(MAD_TO_SIGMA * float(np.median(r)), MIN_SIGMA)
+        return out
 
     def _pass(self, pts_level, lev: int, T: np.ndarray, robust_c: float, do_matrix: bool) -> None:
         for vi, pts in enumerate(pts_level):
@@ -409,6 +430,7 @@ class Tracker:
                     pts = pts.take(self.options.max_points, self.rng)
                 per.append(pts)
             out.append(per)
+        self._level_starts = [[p.part_start.copy() for p in per] for per in out]
         return out
 
     def solve_frame(self, pose_ref: Pose, renders, delta_pred: np.ndarray | None = None,

@@ -1,0 +1,241 @@
+"""Bench section: tracking speed (frames/s, time split), the equation builder, whole-process rate.
+
+The default 12-part body (39 parameters) in a smooth whole-body motion, seen
+by 1, 2 or 4 cameras of 320x240 at 3.5 m, textured procedurally (a texture
+fixed on each part, a static textured background; rendered through the
+project's own renderer and back-projected). Tables:
+
+* the numba builder (fused, per-part 6x6 blocks) against the vectorised numpy
+  reference (rows by broadcasting, ``A.T @ A`` by BLAS) on the same frame's
+  level-0 equations of 4 views: ms per build, their ratio, ms per 15,000
+  equations (best of several batches);
+* frames/s of the tracker in this process and the time split per frame
+  (render, gradients, equation build, solve, I/O), for 1, 2 and 4 cameras,
+  with one iteration on one level and with the defaults;
+* the whole ``mvtrack track`` process on a quad video (start-up included).
+
+Numbers on a shared machine move with its load: the tables give the best of a
+few runs.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+SIZE = (320, 240)
+#: Frames of the in-process runs and of the process run.
+FRAMES_INPROCESS = 120
+FRAMES_PROCESS = 300
+#: Repetitions (best reported).
+REPEATS = 2
+BUILD_BATCHES = 7
+BUILD_PER_BATCH = 10
+PROCESS_TIMEOUT_S = 600
+
+# procedural texture (grey levels) on each part, in part coordinates (m)
+_WAVES = ((np.array([41.0, 17.0, 29.0]), 38.0, 0.3), (np.array([-13.0, 53.0, 23.0]), 30.0, 1.1),
+          (np.array([22.0, -31.0, 61.0]), 24.0, 2.0), (np.array([77.0, 40.0, -35.0]), 14.0, 0.7))
+
+
+def _texture(p, part):
+    out = np.full(len(p), 128.0)
+    for k, (f, a, ph) in enumerate(_WAVES):
+        out += a * np.sin(p @ f + ph + 0.9 * part * (k + 1))
+    return out
+
+
+def bench_cameras(n: int, size=SIZE):
+    from ..camera import Camera, look_at
+
+    w, h = size
+    cams = []
+    for k in range(n):
+        a = 0.4 + 2 * np.pi * k / 4
+        eye = np.array([3.5 * np.cos(a), 3.5 * np.sin(a), 1.4])
+        K = np.array([[300.0, 0, (w - 1) / 2], [0, 300.0, (h - 1) / 2], [0, 0, 1]])
+        cams.append(Camera(f"cam{k + 1}", size, K=K, R_world_cam=look_at(eye, [0, 0, 1.0]), t_world_cam=eye))
+    return cams
+
+
+def motion(body, n_frames: int, seed: int = 0):
+    """Smooth whole-body motion: every dof a slow sinusoid (list of (P, 4, 4))."""
+    from ..kinematics import apply_increment, forward_kinematics, rest_pose
+
+    rng = np.random.default_rng(seed)
+    n = body.layout.n
+    amp = rng.uniform(0.1, 0.35, n)
+    f = rng.uniform(0.01, 0.03, n) * 1.5
+    ph = rng.uniform(0, 2 * np.pi, n)
+    out = []
+    for t in range(n_frames):
+        d = amp * np.sin(2 * np.pi * f * t + ph)
+        d[:3] = [0.2 * np.sin(0.03 * t), 0.1 * np.sin(0.02 * t), 0.0]
+        d[3:6] *= 0.3
+        out.append(forward_kinematics(body, apply_increment(body, rest_pose(body), d)))
+    return out
+
+
+def textured_views(renderer, cameras, T):
+    views = []
+    for i, cam in enumerate(cameras):
+        labels, depth = renderer.render(T, i)
+        h, w = labels.shape
+        vv, uu = np.nonzero(labels)
+        z = depth[vv, uu].astype(float)
+        K = cam.K
+        p_w = cam.cam_to_world(np.stack([(uu - K[0, 2]) / K[0, 0] * z, (vv - K[1, 2]) / K[1, 1] * z, z], 1))
+        part = labels[vv, uu].astype(np.int64) - 1
+        p = np.einsum("nji,nj->ni", T[part, :3, :3], p_w - T[part, :3, 3])
+        ug, vg = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+        img = 90.0 + 30.0 * np.sin(0.11 * ug + 0.5 * i) * np.cos(0.07 * vg)
+        img[vv, uu] = _texture(p, part)
+        views.append(np.clip(img, 0, 255).astype(np.uint8))
+    return views
+
+
+def _best_time(fn, batches=BUILD_BATCHES, per=BUILD_PER_BATCH) -> float:
+    fn()
+    best = float("inf")
+    for _ in range(batches):
+        t = time.perf_counter()
+        for _ in range(per):
+            fn()
+        best = min(best, (time.perf_counter() - t) / per)
+    return best
+
+
+def bench_builder(body, cams, Ts, renderer):
+    """(n equations, numba ms, numpy ms) for the level-0 equations of all views of one frame."""
+    from .. import equations as eq
+    from ..tracker import TrackOptions, Tracker
+
+    tr = Tracker(body, cams, TrackOptions(), renderer)
+    tr.load(textured_views(renderer, cams, Ts[0]))
+    tr.advance()
+    tr.load(textured_views(renderer, cams, Ts[1]))
+    pts = [p[0] for p in tr.extract(Ts[0], renderer.render_all(Ts[0]))]
+    T = Ts[1]
+    ne = eq.NormalEquations(len(body.parts), tr.cols.n)
+    resid = [np.zeros(p.n) for p in pts]
+    stacks = [v.stacks[0] for v in tr.next_images]
+    Ks = [c.K for c in tr.cameras]
+
+    def numba_build():
+        ne.reset()
+        for vi, p in enumerate(pts):
+            eq.accumulate(ne, p, T, tr.T_cam_world[vi], Ks[vi], stacks[vi], eq.ROBUST_HUBER, 20.0, resid[vi])
+        ne.finish(T, tr.cols)
+
+    imgs = [(np.ascontiguousarray(s[:, :, 0]), np.ascontiguousarray(s[:, :, 1]),
+             np.ascontiguousarray(s[:, :, 2])) for s in stacks]
+
+    def numpy_build():
+        H = np.zeros((tr.cols.n, tr.cols.n))
+        for vi, p in enumerate(pts):
+            Hv, gv, _ = eq.reference_normal_equations(tr.cols, p, T, tr.T_cam_world[vi], Ks[vi], *imgs[vi],
+                                                      eq.ROBUST_HUBER, 20.0)
+            H += Hv
+        return H
+
+    numba_build()
+    n_eq = ne.n_equations
+    H_nb = ne.H.copy()
+    H_np = numpy_build()
+    rel = float(np.abs(H_nb - H_np).max() / np.abs(H_np).max())
+    return n_eq, 1e3 * _best_time(numba_build), 1e3 * _best_time(numpy_build, batches=3, per=3), rel
+
+
+def bench_inprocess(body, cams, Ts, views, options):
+    from ..rig import Layout, Rig
+    from ..tracker import track
+
+    rig = Rig(30.0, Layout("separate"), tuple(cams))
+    best = None
+    for _ in range(REPEATS):
+        s = track(rig, body, views, Ts[0], options)
+        if best is None or s.fps > best.fps:
+            best = s
+    return best
+
+
+def _run_process(args, timeout=PROCESS_TIMEOUT_S) -> float:
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "mvtrack", "-q", "track", *args], check=True, timeout=timeout,
+                   stdout=subprocess.DEVNULL)
+    return time.perf_counter() - t
+
+
+def run(report) -> None:
+    from ..body import default_body_path, load_default_body
+    from ..evaluate import evaluate
+    from ..posefile import PoseFrame, PoseReader, write_poses
+    from ..render import Renderer
+    from ..rig import Layout, Rig, write_rig
+    from ..tracker import TrackOptions
+    from ..video import VideoSink
+
+    body = load_default_body()
+    cams4 = bench_cameras(4)
+    Ts = motion(body, FRAMES_PROCESS)
+    rend4 = Renderer(body, cams4, backend="numba")
+    views4 = [textured_views(rend4, cams4, T) for T in Ts]
+
+    # --- builder ---------------------------------------------------------------------
+    n_eq, t_nb, t_np, rel = bench_builder(body, cams4, Ts, rend4)
+    report("track: normal-equation builder, 4 views, level 0 (one Gauss-Newton iteration)",
+           ["equations", "numba fused (ms)", "numpy reference (ms)", "numpy / numba",
+            "numba ms per 15,000 equations", "max rel. difference"],
+           [[n_eq, t_nb, t_np, t_np / t_nb, t_nb * 15000 / n_eq, f"{rel:.1e}"]])
+
+    # --- in-process frames/s -------------------------------------------------------------
+    configs = [("1 iteration, 1 level", TrackOptions(iterations=1, levels=1)),
+               ("1 iteration, 3 levels", TrackOptions(iterations=1)),
+               ("defaults (3 it. x 3 levels)", TrackOptions())]
+    rows = []
+    truth = [PoseFrame.from_T(i, 0.0, "ok", body, T) for i, T in enumerate(Ts)]
+    for n in (1, 2, 4):
+        cams = cams4[:n]
+        rend = Renderer(body, cams, backend="numba")
+        views = [v[:n] for v in views4[:FRAMES_INPROCESS]]
+        for name, opt in configs:
+            s = bench_inprocess(body, cams, Ts, views, opt)
+            mt = s.mean_timings
+            total = sum(mt.get(k, 0.0) for k in ("render", "gradients", "build", "solve", "io"))
+            rows.append([n, name, s.fps, mt.get("render", 0), mt.get("gradients", 0), mt.get("build", 0),
+                         mt.get("solve", 0), mt.get("io", 0), mt.get("decode", 0), total])
+        del rend
+    report(f"track: frames/s in process and time per frame (ms), {SIZE[0]}x{SIZE[1]} views, "
+           f"{FRAMES_INPROCESS} frames, 39 parameters",
+           ["cameras", "settings", "frames/s", "render", "gradients", "build", "solve", "io",
+            "grey+undistort (reader thread)", "sum"], rows)
+
+    # --- whole process on a quad video ----------------------------------------------------
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="mvtrack-bench-") as tmp:
+        rig = Rig(30.0, Layout("quad", tuple(c.name for c in cams4)), tuple(cams4))
+        write_rig(rig, os.path.join(tmp, "rig.yaml"))
+        sink = VideoSink(rig, os.path.join(tmp, "video.avi"))
+        for v in views4:
+            sink.write([np.repeat(x[:, :, None], 3, axis=2) for x in v])
+        sink.close()
+        write_poses([PoseFrame.from_T(0, 0.0, "ok", body, Ts[0])], os.path.join(tmp, "init.jsonl"))
+        base = [os.path.join(tmp, "rig.yaml"), os.path.join(tmp, "video.avi"), "--body", default_body_path(),
+                "--init", os.path.join(tmp, "init.jsonl")]
+        startup = min(_run_process(base + ["--frames", "1", "-o", os.path.join(tmp, "p.jsonl")])
+                      for _ in range(REPEATS))
+        for name, extra in (("1 iteration, 3 levels", ["--iterations", "1"]), ("defaults", [])):
+            out = os.path.join(tmp, "poses.jsonl")
+            wall = min(_run_process(base + extra + ["-o", out]) for _ in range(REPEATS))
+            s = evaluate(body, list(PoseReader(out)), truth).summary()
+            rows.append([name, FRAMES_PROCESS, wall, FRAMES_PROCESS / wall, startup,
+                         (FRAMES_PROCESS - 1) / max(wall - startup, 1e-9), s["joint_mean_mm"],
+                         s["marker_mean_mm"]])
+    report(f"track: the whole `mvtrack track` process, 4 views of {SIZE[0]}x{SIZE[1]} (quad FFV1 video)",
+           ["settings", "frames", "wall (s)", "frames/s (start-up included)", "start-up (s)",
+            "frames/s after start-up", "joint error mean (mm)", "distal marker error mean (mm)"], rows)
