@@ -52,8 +52,11 @@ def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
             fh = open(path, mode, **kwargs)
         except OSError as exc:
             raise OutputError(f"{path}: cannot write: {exc.strerror}") from None
-        with fh:
-            yield fh
+        try:
+            with fh:
+                yield fh
+        except OSError as exc:  # the close (flush) of a device, e.g. /dev/full
+            raise OutputError(f"{path}: cannot write: {exc.strerror}") from None
         return
     ensure_parent(target)
     folder = os.path.dirname(os.path.abspath(target))

@@ -9,18 +9,20 @@ logged warning, or an error with ``strict=True``), never silently dropped.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import logging
 import math
 import os
+import stat
 import sys
 from dataclasses import dataclass, field
 from typing import IO, Iterator
 
 import numpy as np
 
-from .errors import OutputError, PoseFileError
+from .errors import MvtrackError, OutputError, PoseFileError
 from .fileio import atomic_open, ensure_parent
 from .rotations import make_T
 from .schema import ROTATION_TOL
@@ -228,6 +230,7 @@ class PoseWriter:
 
     def __init__(self, dst: str | os.PathLike | IO[str], append: bool = False, fsync_every: int = 25):
         self._close = False
+        self._sync = False
         self._n = 0
         self.fsync_every = fsync_every
         if isinstance(dst, (str, os.PathLike)) and os.fspath(dst) == "-":
@@ -241,6 +244,8 @@ class PoseWriter:
             except OSError as exc:
                 raise OutputError(f"{self.name}: cannot write: {exc.strerror}") from None
             self._close = True
+            # fsync only files on disk (a device such as /dev/null refuses it)
+            self._sync = stat.S_ISREG(os.fstat(self.fh.fileno()).st_mode)
         else:
             self.fh = dst
             self.name = getattr(dst, "name", "<stream>")
@@ -250,7 +255,7 @@ class PoseWriter:
             self.fh.write(frame.to_json() + "\n")
             self.fh.flush()
             self._n += 1
-            if self._close and self._n % self.fsync_every == 0:
+            if self._close and self._sync and self._n % self.fsync_every == 0:
                 os.fsync(self.fh.fileno())
         except BrokenPipeError:
             raise
@@ -261,15 +266,23 @@ class PoseWriter:
         if self._close and not self.fh.closed:
             try:
                 self.fh.flush()
-                os.fsync(self.fh.fileno())
+                if self._sync:
+                    os.fsync(self.fh.fileno())
+            except OSError as exc:
+                raise OutputError(f"{self.name}: cannot write: {exc.strerror}") from None
             finally:
-                self.fh.close()
+                with contextlib.suppress(OSError):
+                    self.fh.close()
 
     def __enter__(self) -> "PoseWriter":
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            self.close()
+        else:  # the error in flight is the one to report (a full disk fails the close too)
+            with contextlib.suppress(MvtrackError):
+                self.close()
 
 
 def write_poses(frames, path: str | os.PathLike) -> None:
