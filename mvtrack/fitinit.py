@@ -102,6 +102,7 @@ MAX_BODY_STEP = 0.05
 #: standard deviation (rad) of their rotation about each axis of each joint.
 SEARCH_CANDIDATES = 40
 SEARCH_SIGMA = 0.5
+TORSO_TERMS = "all"
 #: Iterations per stage, by name.
 DEFAULT_ITERATIONS = {"torso": 10, "limbs": 10, "all": 12, "body": 12, "search": 1}
 #: Stages run at each level by default (coarsest level first).
@@ -584,9 +585,16 @@ def default_torso(body: Body) -> tuple[str, ...]:
 
 
 def _make_renderer(body: Body, cameras: Sequence[Camera], cull_back: bool | None = None):
+    """The numba region renderer (the fit makes many: its info line is held back)."""
     from .render import Renderer
 
-    return Renderer(body, cameras, backend="numba", cull_back=cull_back)
+    rlog = logging.getLogger("mvtrack.render")
+    level = rlog.level
+    rlog.setLevel(max(level, logging.WARNING))
+    try:
+        return Renderer(body, cameras, backend="numba", cull_back=cull_back)
+    finally:
+        rlog.setLevel(level)
 
 
 def _check_inputs(cameras: Sequence[Camera], masks: Sequence[np.ndarray], views) -> None:
@@ -725,7 +733,7 @@ class _Fitter:
         def evaluate(pose, body, rend):
             T = forward_kinematics(body, pose)
             terms = _evaluate(rend, lviews, T, self.P, opt, use_edges, scale_px)
-            if stage == "torso":
+            if stage == "torso" and TORSO_TERMS == "torso":
                 terms = _subset(terms, self.torso[terms.part])
             return T, terms
 
@@ -915,3 +923,70 @@ def overlay_image(view: np.ndarray, labels: np.ndarray, foreground: np.ndarray |
     edge = mm & (cv2.erode(mm, _CROSS) == 0)
     out[edge.astype(bool)] = OUTLINE_BGR
     return out
+
+
+# ---------------------------------------------------------------------------
+# a guess from the silhouettes alone
+
+#: Headings (deg) tried by :func:`search_heading` when the user gives none.
+HEADING_CANDIDATES = tuple(range(0, 360, 45))
+#: Pyramid level and iterations of the quick fit that scores one heading.
+HEADING_LEVEL = 2
+HEADING_ITERATIONS = 6
+
+
+def locate_on_floor(cameras: Sequence[Camera], masks: Sequence[np.ndarray]) -> tuple[float, float]:
+    """Floor position (x, y) of the subject: the point nearest to every view's silhouette-centroid ray.
+
+    Args:
+        cameras: pinhole cameras; masks: per camera (H, W) bool foreground.
+
+    Raises:
+        TrackingError: fewer than two views show any foreground.
+    """
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    used = 0
+    for cam, m in zip(cameras, masks):
+        m8 = np.asarray(m, np.uint8)
+        n, lab, stats, cent = cv2.connectedComponentsWithStats(m8, connectivity=8)
+        if n <= 1:
+            continue
+        k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        u, v = cent[k]
+        d = cam.R_world_cam @ np.linalg.solve(cam.K, np.array([u, v, 1.0]))
+        d /= np.linalg.norm(d)
+        M = np.eye(3) - np.outer(d, d)
+        A += M
+        b += M @ cam.t_world_cam
+        used += 1
+    if used < 2:
+        raise TrackingError(f"the subject is seen in {used} view(s): cannot place it (give --at x,y)")
+    p = np.linalg.lstsq(A, b, rcond=None)[0]
+    return float(p[0]), float(p[1])
+
+
+def search_heading(cameras: Sequence[Camera], body: Body, masks: Sequence[np.ndarray],
+                   pose_for_heading, headings: Sequence[float] = HEADING_CANDIDATES) -> tuple[float, Pose]:
+    """Try each heading with a quick coarse fit of the trunk; return the best (deg, fitted pose).
+
+    ``pose_for_heading(deg) -> Pose`` builds the guess for one heading. The
+    score is the silhouette XOR at the coarse level after the quick fit.
+    Front and back of a body look alike in silhouettes; the feet and the
+    limbs' bends decide, so check the overlays.
+    """
+    opts = FitOptions(levels=(HEADING_LEVEL,), schedule=(("torso", "all"),),
+                      iterations={"torso": HEADING_ITERATIONS, "all": HEADING_ITERATIONS},
+                      robust_scale_px=3.0, group_weights=False)
+    lcams = [level_camera(c, HEADING_LEVEL) for c in cameras]
+    fgs = [downscale_mask(m, HEADING_LEVEL) for m in masks]
+    rend = _make_renderer(body, lcams)
+    best = None
+    for h in headings:
+        res = fit_pose(cameras, body, masks, pose_for_heading(float(h)), opts)
+        T = forward_kinematics(body, res.pose)
+        score = sum(int(np.count_nonzero((rend.render(T, i)[0] > 0) ^ fg)) for i, fg in enumerate(fgs))
+        log.debug("fit-init: heading %5.1f deg: xor %d px", h, score)
+        if best is None or score < best[0]:
+            best = (score, float(h), res.pose)
+    return best[1], best[2]

@@ -42,6 +42,7 @@ class SilhouetteOptions:
         min_difference: ... and at least this many grey levels (compression noise).
         shadow_min_brightness: darkening down to this brightness ratio with
             unchanged chromaticity counts as shadow (1.0 disables shadows).
+        median_px: median filter (3 or 5; smaller = off) of the per-pixel score.
         open_px: opening kernel (px at 240 lines; scaled with the image).
         close_px: closing kernel (px at 240 lines).
         min_blob_frac: blobs smaller than this fraction of the image are dropped.
@@ -49,10 +50,11 @@ class SilhouetteOptions:
         hole_frac: holes smaller than this fraction of the image are filled.
     """
 
-    threshold: float = 4.0
+    threshold: float = 3.0
     min_difference: float = 12.0
     shadow_min_brightness: float = 0.55
-    open_px: int = 3
+    median_px: int = 3
+    open_px: int = 0
     close_px: int = 3
     min_blob_frac: float = 0.0008
     min_blob_rel: float = 0.02
@@ -128,9 +130,14 @@ def colour_distortion(frame: np.ndarray, bg: np.ndarray) -> tuple[np.ndarray, np
     return alpha, cd
 
 
-def raw_foreground(frame: np.ndarray, background: Background,
-                   options: SilhouetteOptions = SilhouetteOptions()) -> np.ndarray:
-    """Per-pixel foreground decision before morphology: (H, W) bool."""
+def distortion_score(frame: np.ndarray, background: Background,
+                     options: SilhouetteOptions = SilhouetteOptions()) -> np.ndarray:
+    """Per-pixel foreground score: (H, W) float32, > 1 means foreground.
+
+    The largest of the chromaticity distortion, the brightening, and (below
+    the shadow brightness) the darkening, each divided by its threshold; then
+    a 3x3 median, which removes isolated noise without moving boundaries.
+    """
     if frame.shape[:2] != background.shape:
         raise InputError(f"background is {background.shape[1]}x{background.shape[0]}, "
                          f"the frame {frame.shape[1]}x{frame.shape[0]}")
@@ -138,15 +145,23 @@ def raw_foreground(frame: np.ndarray, background: Background,
     if background.sigma is None:
         sigma = max(MIN_NOISE, float(np.median(cd)) / RAYLEIGH_MEDIAN)
     else:
+        # the frame's noise and the (median) background's
         sigma = np.maximum(background.sigma, MIN_NOISE)
-    thr = np.maximum(options.threshold * sigma, options.min_difference)
-    bnorm = np.linalg.norm(background.mean, axis=2)
+    thr = np.maximum(options.threshold * sigma, options.min_difference).astype(np.float32)
+    bnorm = np.linalg.norm(np.asarray(background.mean, np.float32), axis=2)
     dbright = (alpha - 1.0) * bnorm  # grey levels along the background colour
-    fg = cd > thr
-    fg |= dbright > thr                              # brighter: never a shadow
-    darker = -dbright > thr
-    fg |= darker & (alpha < options.shadow_min_brightness)  # too dark for a shadow
-    return fg
+    score = np.maximum(cd, dbright)
+    dark = np.where(alpha < options.shadow_min_brightness, -dbright, 0.0)
+    score = (np.maximum(score, dark) / thr).astype(np.float32)
+    if options.median_px >= 3:
+        score = cv2.medianBlur(score, 3 if options.median_px < 5 else 5)
+    return score
+
+
+def raw_foreground(frame: np.ndarray, background: Background,
+                   options: SilhouetteOptions = SilhouetteOptions()) -> np.ndarray:
+    """Per-pixel foreground decision before morphology: (H, W) bool."""
+    return distortion_score(frame, background, options) > 1.0
 
 
 def _kernel(px: int, height: int) -> np.ndarray | None:

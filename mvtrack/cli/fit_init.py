@@ -1,0 +1,252 @@
+"""``mvtrack fit-init RIG VIDEO... --body BODY [--guess G] [--at x,y --heading D --preset P] -o INIT.jsonl``."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+
+import click
+import numpy as np
+
+from . import command
+
+log = logging.getLogger(__name__)
+
+#: File endings read as still images (a background frame) rather than videos.
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+#: Frames scanned for the temporal-median background when the video's length is unknown.
+MEDIAN_SCAN_FRAMES = 300
+#: A mean IoU after the fit below this marks the pose ``poor_fit`` (and warns).
+MIN_GOOD_IOU = 0.7
+
+
+def _is_image(path: str) -> bool:
+    return os.fspath(path).lower().endswith(IMAGE_SUFFIXES)
+
+
+def _split_image(rig, img: np.ndarray, path: str) -> list[np.ndarray]:
+    """A quad image -> views in rig camera order (the video reader's tile rule)."""
+    from ..errors import VideoError
+
+    w, h = rig.tile_size
+    H, W = img.shape[:2]
+    if (W, H) != (2 * w, 2 * h):
+        raise VideoError(f"{path}: image is {W}x{H}, the quad rig needs {2 * w}x{2 * h}")
+    out = []
+    for name in rig.names:
+        k = rig.layout.tiles.index(name)
+        r, c = divmod(k, 2)
+        out.append(np.ascontiguousarray(img[r * h:(r + 1) * h, c * w:(c + 1) * w]))
+    return out
+
+
+def _read_images(rig, paths: list[str]) -> list[np.ndarray]:
+    import cv2
+
+    from ..errors import VideoError
+
+    imgs = []
+    for p in paths:
+        img = cv2.imread(p, cv2.IMREAD_COLOR)
+        if img is None:
+            raise VideoError(f"{p}: cannot read the image")
+        imgs.append(img)
+    if rig.layout.kind == "quad":
+        if len(imgs) != 1:
+            raise VideoError(f"a quad rig takes one background image, got {len(imgs)}")
+        return _split_image(rig, imgs[0], paths[0])
+    if len(imgs) != len(rig.cameras):
+        raise VideoError(f"a separate-video rig takes one background image per camera, got {len(imgs)}")
+    for p, img, cam in zip(paths, imgs, rig.cameras):
+        if (img.shape[1], img.shape[0]) != cam.size:
+            raise VideoError(f"{p}: image is {img.shape[1]}x{img.shape[0]}, camera {cam.name} is "
+                             f"{cam.width}x{cam.height}")
+    return imgs
+
+
+def _read_frame(rig, paths: list[str], frame: int) -> list[np.ndarray]:
+    from ..errors import VideoError
+    from ..video import open_video
+
+    src = open_video(rig, paths, start=frame, max_frames=1)
+    for views in src:
+        return views
+    raise VideoError(f"{paths[0]}: no frame {frame}")
+
+
+def _sample_frames(rig, paths: list[str]) -> list[list[np.ndarray]]:
+    """Frames sampled evenly across the video(s): list over frames of per-camera views."""
+    from ..silhouette import sample_indices
+    from ..video import open_video
+
+    src = open_video(rig, paths)
+    n = src.n_frames
+    if n is None:
+        frames = []
+        for k, views in enumerate(src):
+            frames.append(views)
+            if k + 1 >= MEDIAN_SCAN_FRAMES:
+                break
+        return [frames[i] for i in sample_indices(len(frames))]
+    src.close()
+    wanted = sample_indices(n)
+    out = []
+    with open_video(rig, paths) as src:
+        for i, views in src.frames():
+            if i in wanted:
+                out.append(views)
+            if i >= wanted[-1]:
+                break
+    return out
+
+
+def _backgrounds(rig, videos: list[str], background: tuple[str, ...]):
+    """Per camera :class:`~mvtrack.silhouette.Background` (distorted, as recorded)."""
+    from ..silhouette import background_from_frames
+
+    if background:
+        paths = list(background)
+        if all(_is_image(p) for p in paths):
+            frames = [_read_images(rig, paths)]
+            what = "background image"
+        else:
+            frames = _sample_frames(rig, paths)
+            what = f"{len(frames)} frames of the background clip"
+    else:
+        frames = _sample_frames(rig, videos)
+        what = f"temporal median of {len(frames)} frames sampled across the video"
+    log.info("background: %s", what)
+    return [background_from_frames([f[i] for f in frames]) for i in range(len(rig.cameras))]
+
+
+def _print_table(names, before, after, stream=None) -> None:
+    rows = [("view", "IoU before", "IoU after")]
+    rows += [(n, f"{b:.3f}", f"{a:.3f}") for n, b, a in zip(names, before, after)]
+    rows.append(("mean", f"{np.mean(before):.3f}", f"{np.mean(after):.3f}"))
+    widths = [max(len(r[k]) for r in rows) for k in range(3)]
+    for r in rows:
+        click.echo("  ".join(c.ljust(w) if k == 0 else c.rjust(w) for k, (c, w) in enumerate(zip(r, widths))),
+                   file=stream)
+
+
+@command("fit-init")
+@click.argument("rig_path", metavar="RIG", type=click.Path(dir_okay=False))
+@click.argument("videos", metavar="VIDEO...", nargs=-1, required=True)
+@click.option("--body", "body_path", required=True, type=click.Path(dir_okay=False),
+              help="Body model (body.yaml).")
+@click.option("--guess", "guess_path", type=click.Path(dir_okay=False),
+              help="Starting pose: a pose file (.jsonl: the line of --frame, else the first) or a YAML "
+                   "description (at, heading, preset, root_height, joints).")
+@click.option("--at", "at", help="Floor position x,y (m) of the body [default: from the silhouettes].")
+@click.option("--heading", type=float, help="Heading (deg about +z, 0 = facing +x) [default: searched].")
+@click.option("--preset", type=click.Choice(["standing", "arms-out", "t-pose", "walking"]),
+              help="Named starting posture [default: standing].")
+@click.option("--frame", type=click.IntRange(min=0), default=0, show_default=True, help="Video frame to fit.")
+@click.option("--background", multiple=True,
+              help="The empty scene: a clip in the rig's layout, or an image (quad image, or one per "
+                   "camera; repeat the option) [default: temporal median of the video].")
+@click.option("--fit-body", "fit_body_path", type=click.Path(dir_okay=False),
+              help="Also fit the body's size and limb lengths; write the fitted body.yaml here.")
+@click.option("--overlays", "overlay_dir", type=click.Path(file_okay=False),
+              help="Write <camera>_before.png / <camera>_after.png overlays here.")
+@click.option("--edges", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
+              help="Weight of the image-edge term (0 = silhouettes only).")
+@click.option("--json", "as_json", is_flag=True, help="Print the IoU report as JSON instead of a table.")
+@click.option("-o", "--output", required=True, help="Initial pose (.jsonl, one line), - for stdout.")
+def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, frame, background,
+                 fit_body_path, overlay_dir, edges, as_json, output):
+    """Fit the body model to frame --frame of the VIDEO(s) of a calibrated RIG.
+
+    From a rough guess (a pose file, a YAML description, or --at/--heading/
+    --preset; with none of them the position comes from the silhouettes and
+    the heading is searched), all motion parameters are refined against the
+    foreground silhouettes of every view (background subtraction), coarse to
+    fine, trunk before limbs. The per-view silhouette IoU before and after is
+    printed on stdout; the pose is written to -o.
+    """
+    import cv2
+
+    from ..body import load_body, write_body
+    from ..fitinit import FitOptions, fit_pose, locate_on_floor, overlay_image, search_heading
+    from ..guess import GuessSpec, is_pose_file, load_guess, parse_at
+    from ..imageops import Undistorter
+    from ..posefile import PoseFrame, write_poses
+    from ..rig import load_rig
+    from ..silhouette import foreground_masks
+    from ..errors import OutputError
+
+    rig = load_rig(rig_path)
+    body = load_body(body_path)
+    at_xy = parse_at(at) if at is not None else None
+    paths = list(videos)
+    views_raw = _read_frame(rig, paths, frame)
+    bgs = _backgrounds(rig, paths, background)
+    und = [Undistorter(c) for c in rig.cameras]
+    views = [u(v) for u, v in zip(und, views_raw)]
+    from ..silhouette import Background
+
+    bgs = [Background(u(b.mean), None if b.sigma is None else u(b.sigma)) for u, b in zip(und, bgs)]
+    cams = [u.camera for u in und]
+    masks = foreground_masks(views, bgs)
+
+    overrides = {"at": at_xy, "heading_deg": heading, "preset": preset}
+    pose_file = guess_path is not None and is_pose_file(guess_path)
+    init = None
+    if not pose_file:
+        spec_over = dict(overrides)
+        if at_xy is None and (guess_path is None or not _spec_has(guess_path, "at")):
+            spec_over["at"] = locate_on_floor(cams, masks)
+            log.info("placed on the floor at x=%.2f y=%.2f m from the silhouettes", *spec_over["at"])
+        if heading is None and (guess_path is None or not _spec_has(guess_path, "heading")):
+            def pose_for(h):
+                return load_guess(body, guess_path, frame, {**spec_over, "heading_deg": h})
+            best, _ = search_heading(cams, body, masks, pose_for)
+            spec_over["heading_deg"] = best
+            log.info("heading searched: %.0f deg (give --heading to fix it)", best)
+        init = load_guess(body, guess_path, frame, spec_over)
+    else:
+        init = load_guess(body, guess_path, frame, overrides)
+
+    opts = FitOptions(fit_body=fit_body_path is not None, edge_weight=edges)
+    res = fit_pose(cams, body, masks, init, opts, views=views if edges > 0 else None)
+    status = "ok" if float(np.mean(res.iou_after)) >= MIN_GOOD_IOU else "poor_fit"
+    if status != "ok":
+        log.warning("poor fit: mean silhouette IoU %.2f < %.2f (check the overlays and the guess)",
+                    float(np.mean(res.iou_after)), MIN_GOOD_IOU)
+    report = {"frame": frame, "status": status, "seconds": round(res.seconds, 3),
+              "views": {c.name: {"iou_before": round(float(b), 4), "iou_after": round(float(a), 4)}
+                        for c, b, a in zip(cams, res.iou_before, res.iou_after)},
+              "mean_iou_before": round(float(np.mean(res.iou_before)), 4),
+              "mean_iou_after": round(float(np.mean(res.iou_after)), 4)}
+    if res.body_factors:
+        report["body_factors"] = {k: round(v, 4) for k, v in res.body_factors.items()}
+    if fit_body_path is not None:
+        write_body(res.body, fit_body_path)
+        log.info("fitted body written to %s (scale %.3f)", fit_body_path, res.body_factors.get("scale", 1.0))
+    extra = {"fit_init": report}
+    pf = PoseFrame.from_T(frame, frame / rig.fps, status, res.body, res.T_world_part, extra)
+    write_poses([pf], output)
+    if overlay_dir is not None:
+        try:
+            os.makedirs(overlay_dir, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(f"{overlay_dir}: cannot create the overlay folder: {exc.strerror}") from None
+        for c, v, m, lb, la in zip(cams, views, masks, res.labels_before, res.labels_after):
+            for tag, lab in (("before", lb), ("after", la)):
+                p = os.path.join(overlay_dir, f"{c.name}_{tag}.png")
+                if not cv2.imwrite(p, overlay_image(v, lab, m)):
+                    raise OutputError(f"{p}: cannot write the overlay image")
+    out = None if output != "-" else click.get_text_stream("stderr")
+    if as_json:
+        click.echo(json.dumps(report), file=out)
+    else:
+        _print_table([c.name for c in cams], res.iou_before, res.iou_after, stream=out)
+
+
+def _spec_has(path: str, key: str) -> bool:
+    """Whether the YAML description at ``path`` sets ``key`` (it is validated later)."""
+    from ..schema import load_yaml
+
+    node = load_yaml(path)
+    return isinstance(node.value, dict) and key in node.value
