@@ -81,7 +81,10 @@ class Node:
     def _child_path(self, key: Any) -> str:
         if isinstance(key, int):
             return f"{self.path}[{key}]"
-        return f"{self.path}.{key}" if self.path else str(key)
+        key = str(key)
+        if not key.isprintable():  # a newline in a key would break the one-line error
+            key = repr(key)
+        return f"{self.path}.{key}" if self.path else key
 
     # ---- containers ---------------------------------------------------------
     def is_null(self) -> bool:
