@@ -17,7 +17,13 @@ def ensure_parent(path: str | os.PathLike) -> None:
     try:
         os.makedirs(parent, exist_ok=True)
     except OSError as exc:
-        raise OutputError(f"{parent}: cannot create output folder: {exc.strerror}") from None
+        why = exc.strerror
+        up = parent
+        while up != os.path.dirname(up) and not os.path.lexists(up):
+            up = os.path.dirname(up)
+        if os.path.lexists(up) and not os.path.isdir(up):  # a file where a folder should be
+            why = f"{up} is a file, not a folder"
+        raise OutputError(f"{parent}: cannot create output folder: {why}") from None
 
 
 def output_target(path: str | os.PathLike) -> tuple[str, bool]:
