@@ -178,6 +178,8 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
 
     if heading is not None and not np.isfinite(heading):
         raise click.BadParameter(f"expected a finite angle in degrees, got {heading}", param_hint="--heading")
+    if not np.isfinite(edges):  # click's FloatRange lets nan and inf through
+        raise click.BadParameter(f"expected a finite weight, got {edges}", param_hint="--edges")
     rig = load_rig(rig_path)
     body = load_body(body_path)
     at_xy = parse_at(at) if at is not None else None

@@ -39,6 +39,8 @@ def overlay_cmd(rig_path, videos, poses, body_path, output, png_dir, every, code
     from ..posefile import PoseReader
     from ..rig import load_rig
 
+    if alpha != alpha:  # NaN passes click's FloatRange
+        raise click.BadParameter("expected a number from 0 to 1, got nan", param_hint="--alpha")
     if output is None and png_dir is None:
         raise click.UsageError("give -o VIDEO, --png-dir DIR, or both")
     rig = load_rig(rig_path)
