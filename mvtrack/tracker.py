@@ -71,6 +71,9 @@ DIVERGE_RATIO = 2.0
 #: A frame is 'lost' when its final residual exceeds this factor times the median final
 #: residual of the recent good frames (the model no longer explains the images).
 LOST_RESIDUAL_RATIO = 3.0
+#: Floor (grey levels) of that reference: a noise-free or static stretch must not make the
+#: first frames of a movement look lost (good frames on textured video sit at 5-20).
+LOST_RESIDUAL_FLOOR = 8.0
 #: Good frames whose residuals form that reference.
 RESIDUAL_HISTORY = 30
 #: Damped-velocity factor of the motion prediction (measured; see README).
@@ -99,6 +102,8 @@ class TrackOptions:
             (None: the standard constant of the function).
         per_part_scale: one robust scale per part (a fast limb's residuals are
             not discounted against a still torso's).
+        coarse_extra_iterations: further iterations on each level but the finest
+            (cheap: a level has a quarter of the points of the next finer one).
         predict: start each frame from a damped constant-velocity prediction.
         predict_damping: fraction of the last frame's motion predicted.
         joint_limits: soft limits on each part's rotation from its parent.
@@ -114,6 +119,7 @@ class TrackOptions:
     robust: str = "huber"
     robust_k: float | None = None
     per_part_scale: bool = True
+    coarse_extra_iterations: int = 0
     predict: bool = True
     predict_damping: float = PREDICT_DAMPING
     joint_limits: bool = True
@@ -487,7 +493,8 @@ class Tracker:
                 # finer levels: the scale of the coarser level's last residuals (no extra pass)
                 robust_c = self._robust_c(prev_sizes)
             prev_sizes = sizes
-            for it in range(iters):
+            n_level = iters + (opt.coarse_extra_iterations if lev > 0 else 0)
+            for it in range(n_level):
                 ne.reset()
                 self._pass(level_pts, lev, T, robust_c, True)
                 if ne.n_equations < MIN_EQUATIONS:
@@ -516,7 +523,7 @@ class Tracker:
                 pose = self.math.apply(pose, d)
                 T = self.math.fk(pose)
                 t_solve += time.perf_counter() - ts
-                if self.kind != eq.ROBUST_NONE and it < iters - 1:
+                if self.kind != eq.ROBUST_NONE and it < n_level - 1:
                     robust_c = self._robust_c(sizes)
                 if max(rot, tra) * s < CONVERGED_STEP:
                     break
@@ -552,6 +559,19 @@ class Tracker:
 
 # ---------------------------------------------------------------------------
 # the loop
+
+
+def starts_loss(status: str, flags) -> bool:
+    """Does a frame with this status and these flags make the following frames lost?
+
+    Every frame not ok does, except one that is only ill-conditioned (a weakly observed
+    direction was damped and kept its pose; nothing says the pose is wrong).
+    """
+    if status == STATUS_OK:
+        return False
+    flags = set(flags)
+    return not (status == STATUS_DIVERGED and "ill_conditioned" in flags
+                and not flags & {"residual_grew", "pose_jump", "nonfinite", "singular"})
 
 
 def pose_jump(pose_a: Pose, pose_b: Pose, fps: float) -> bool:
@@ -694,7 +714,7 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
     # the written poses, the written residuals of ok frames, the last status.
     prev_pose: Pose | None = None
     history: list[float] = []
-    lost = False  # a frame was not ok: the following ones are lost until recovered
+    lost = False  # a frame was lost or diverged: the following ones are lost until recovered
     if resume is not None:
         prev_pose = None if resume.T_prev is None else pose_from_world(body, resume.T_prev)
         history, lost = list(resume.history), resume.lost
@@ -736,7 +756,7 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
                     new_pose, res = new_pose2, res2
                     res.flags = sorted(set(res.flags) | {"retried"})
             if res.status == STATUS_OK and len(history) >= 5 and \
-                    res.residual > LOST_RESIDUAL_RATIO * max(float(np.median(history)), MIN_SIGMA):
+                    res.residual > LOST_RESIDUAL_RATIO * max(float(np.median(history)), LOST_RESIDUAL_FLOOR):
                 res.status = STATUS_LOST
                 res.flags = sorted(set(res.flags) | {"residual_high"})
             if res.status == STATUS_OK and pose_jump(pose, new_pose, fps):
@@ -747,7 +767,7 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
                 # background: without a recovery (a key-frame re-fit), frames after a loss stay lost
                 res.status = STATUS_LOST
                 res.flags = sorted(set(res.flags) | {"after_loss"})
-            lost = res.status != STATUS_OK
+            lost = starts_loss(res.status, res.flags)
             if res.status == STATUS_OK:
                 history = (history + [round(res.residual, 4)])[-RESIDUAL_HISTORY:]  # as written
             prev_pose, pose = pose, new_pose

@@ -175,3 +175,60 @@ def test_track_cli_quad_video_with_camera_subset(mesh_sequence, tmp_path):
 def test_fast_forward_kinematics_equals_kinematics(body, rng):
     pose = apply_increment(body, rest_pose(body), rng.normal(0, 0.7, body.layout.n))
     np.testing.assert_allclose(PoseMath(body).fk(pose), forward_kinematics(body, pose), atol=1e-13)
+
+
+# ---------------------------------------------------------------------------
+# the paper's experiments on simulated recordings (slow)
+
+def _cam(name, eye, target=(0.0, 0.0, 1.2), size=(320, 240), f=300.0):
+    from mvtrack.camera import Camera, look_at
+
+    eye = np.array(eye, float)
+    w, h = size
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+    return Camera(name, size, K=K, R_world_cam=look_at(eye, np.array(target)), t_world_cam=eye)
+
+
+def _track_eval(body, cams, Ts, video, fps, options=TrackOptions()):
+    rend = Renderer(body, cams, backend="numba")
+    sink = ListSink()
+    summary = track(Rig(fps, Layout("separate"), tuple(cams)), body, video, Ts[0], options, sink, renderer=rend)
+    truth = [PoseFrame.from_T(i, 0.0, "ok", body, T) for i, T in enumerate(Ts)]
+    return summary, evaluate(body, sink.frames, truth).summary()
+
+
+@pytest.mark.slow
+def test_paper_3_2_single_view_error_is_3x_the_two_view_error():
+    """The right arm lifts towards camera 1 (2 parameters): camera 1 alone vs cameras 1 + 2 (side view)."""
+    motions = pytest.importorskip("mvtrack.motions")
+    from mvtrack.body import load_default_body
+
+    full = load_default_body()
+    body = motions.arm_lift_body(full)
+    fps = 30.0
+    poses = motions.arm_lift(full, int(motions.ARM_LIFT_TIMES[-1] * fps), fps)
+    Ts = [forward_kinematics(body, p) for p in poses]
+    cams = [_cam("cam1", (4.0, 0.0, 1.5)), _cam("cam2", (0.3, -4.0, 1.4))]
+    video = [textured_views(Renderer(body, cams, backend="numba"), body, T, cams) for T in Ts]
+    _, one = _track_eval(body, cams[:1], Ts, [v[:1] for v in video], fps)
+    _, two = _track_eval(body, cams, Ts, video, fps)
+    assert two["joint_mean_mm"] < 5 and two["lost_frames"] == 0
+    assert one["joint_mean_mm"] >= 3 * two["joint_mean_mm"]
+    assert one["marker_mean_mm"] >= 3 * two["marker_mean_mm"]
+
+
+@pytest.mark.slow
+def test_paper_3_3_pitch_from_four_views():
+    """The simulated pitch, all 39 parameters, 4 views of 320x240 (a 640x480 quad): < 20 mm, no frame lost."""
+    motions = pytest.importorskip("mvtrack.motions")
+    from mvtrack.body import load_default_body
+
+    body = load_default_body()
+    fps = 30.0
+    poses = motions.MOTIONS["pitch"].fn(body, int(motions.PITCH_DURATION * fps), fps, np.random.default_rng(0))
+    Ts = [forward_kinematics(body, p) for p in poses]
+    cams = ring(n=4, radius=3.5, height=1.4, target=(0.3, 0, 1.0))
+    video = [textured_views(Renderer(body, cams, backend="numba"), body, T, cams) for T in Ts]
+    summary, s = _track_eval(body, cams, Ts, video, fps)
+    assert summary.frames == len(Ts)
+    assert s["joint_mean_mm"] < 20 and s["lost_frames"] == 0, s
