@@ -17,8 +17,9 @@ bit for bit, on the same machine and software):
 - The motion prediction uses the last two written poses; the residual history
   of the loss test is the written ``residual`` of the last ok frames
   (:data:`mvtrack.tracker.RESIDUAL_HISTORY` of them, the initial line
-  excluded); the loss state is the status of the last written frame (a frame
-  not ok is followed by ``lost`` frames until a recovery).
+  excluded); the loss state follows from the status and flags of the last
+  written frame (a lost or diverged frame is followed by ``lost`` frames until
+  a recovery).
 - Random point subsets (``max_points``) are seeded per frame from
   ``(seed, frame)``, not from a generator that runs through the sequence.
 - Nothing else is carried: the reference image is the video frame itself
@@ -41,7 +42,7 @@ import numpy as np
 
 from .errors import InputError, OutputError
 from .kinematics import forward_kinematics, pose_from_world
-from .posefile import STATUS_OK, PoseReader, truncate_to_complete
+from .posefile import PoseReader, truncate_to_complete
 from .rotations import make_T, orthonormalize
 
 log = logging.getLogger(__name__)
@@ -80,7 +81,8 @@ class ResumeState:
         T: (P, 4, 4) its pose, as written.
         T_prev: (P, 4, 4) the pose of the frame before it, or None (for the prediction).
         history: written residuals of the last ok tracked frames (oldest first).
-        lost: the last frame is not ok (the following frames stay lost until recovered).
+        lost: the last frame started or continued a loss (the following frames stay lost
+            until recovered; :func:`mvtrack.tracker.starts_loss`).
         truncated: characters of a cut-off last line that were removed.
     """
 
@@ -106,7 +108,7 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
             consecutive from ``start``, or it starts from another initial pose.
         OutputError: the file cannot be read or cut.
     """
-    from .tracker import RESIDUAL_HISTORY
+    from .tracker import RESIDUAL_HISTORY, starts_loss
 
     path = os.fspath(path)
     if history_len is None:
@@ -150,4 +152,4 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
         return None
     return ResumeState(frame=last.frame, n_written=n, T=last.T_array(body, path),
                        T_prev=None if prev is None else prev.T_array(body, path), history=list(history),
-                       lost=last.status != STATUS_OK, truncated=cut)
+                       lost=starts_loss(last.status, last.extra.get("flags", [])), truncated=cut)
