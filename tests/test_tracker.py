@@ -232,3 +232,20 @@ def test_paper_3_3_pitch_from_four_views():
     summary, s = _track_eval(body, cams, Ts, video, fps)
     assert summary.frames == len(Ts)
     assert s["joint_mean_mm"] < 20 and s["lost_frames"] == 0, s
+
+
+@pytest.mark.slow
+def test_500_frame_walk_is_tracked_to_the_end():
+    """The paper's longest sequence: 500 frames of walking, 4 views, every frame written and tracked."""
+    motions = pytest.importorskip("mvtrack.motions")
+    from mvtrack.body import load_default_body
+
+    body = load_default_body()
+    fps = 30.0
+    poses = motions.MOTIONS["walk"].fn(body, 500, fps, np.random.default_rng(0))[:500]
+    Ts = [forward_kinematics(body, p) for p in poses]
+    cams = ring(n=4, radius=3.5, height=1.4, target=(0.3, 0, 1.0))
+    video = [textured_views(Renderer(body, cams, backend="numba"), body, T, cams) for T in Ts]
+    summary, s = _track_eval(body, cams, Ts, video, fps)
+    assert summary.frames == 500 and summary.status_counts == {"ok": 500}
+    assert s["joint_mean_mm"] < 15 and s["joint_max_mm"] < 60 and s["lost_frames"] == 0, s
