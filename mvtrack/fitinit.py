@@ -56,8 +56,10 @@ log = logging.getLogger(__name__)
 # ---- tuning constants ---------------------------------------------------------
 #: Pyramid levels used by default, coarsest first (0 = full resolution, k = 1/2^k).
 DEFAULT_LEVELS = (2, 1, 0)
-#: Cauchy scale of the silhouette residuals (pixels of the level being fitted).
-ROBUST_SCALE_PX = 1.5
+#: Cauchy scale of the silhouette residuals (pixels of the level being fitted), by
+#: level: wide at the coarse levels to draw in limbs that are far off, tight at
+#: full resolution; levels beyond the table use its coarsest entry.
+ROBUST_SCALE_BY_LEVEL = {0: 1.5, 1: 2.0, 2: 3.0}
 #: Cauchy scale of the edge residuals (level pixels).
 EDGE_SCALE_PX = 1.5
 #: At most this many outline / coverage pixels per view and evaluation (strided).
@@ -102,7 +104,20 @@ MAX_BODY_STEP = 0.05
 #: standard deviation (rad) of their rotation about each axis of each joint.
 SEARCH_CANDIDATES = 40
 SEARCH_SIGMA = 0.5
-TORSO_TERMS = "all"
+#: Weight of the colour-class terms, and the levels that use them (colours are
+#: learnt from the pose fitted at the coarser levels).
+COLOUR_WEIGHT = 0.5
+COLOUR_LEVELS = (1, 0)
+#: Parts with fewer interior pixels (all views) than this get no colour model.
+COLOUR_MIN_PIXELS = 30
+#: Floor of a part's colour spread (grey levels per channel).
+COLOUR_MIN_SPREAD = 6.0
+#: Parts whose colours differ by less than this many spreads share a class.
+COLOUR_MERGE_SIGMAS = 3.0
+#: A pixel further than this many spreads from every part colour has no class.
+COLOUR_OUTLIER_SIGMAS = 4.0
+#: Margin (px) of the box around model and foreground in which residuals are computed.
+ROI_MARGIN = 3
 #: Iterations per stage, by name.
 DEFAULT_ITERATIONS = {"torso": 10, "limbs": 10, "all": 12, "body": 12, "search": 1}
 #: Stages run at each level by default (coarsest level first).
@@ -124,7 +139,7 @@ class FitOptions:
         outline_weight, coverage_weight, edge_weight: weights of the terms
             (edge 0 = off; it needs the views).
         robust_scale_px: Cauchy scale of silhouette residuals (level pixels); a
-            number, or one per level.
+            number, one per level, or None for :data:`ROBUST_SCALE_BY_LEVEL`.
         group_weights: down-weight (view, part) groups that disagree with the
             other views (robust to a part hidden in one view).
         fit_body: also fit the overall size and paired limb lengths (adds a
@@ -134,6 +149,12 @@ class FitOptions:
         seed: seed of the random limb search (stage ``search``).
         joint_prior: weight of the prior towards the rest angles (0 = off),
             see :data:`JOINT_PRIOR`.
+        colour_weight: weight of the colour-class terms (0 = off; they need
+            the views): parts are grouped by colour, learnt from the views at
+            the current pose, and each group's model region is fitted to the
+            pixels of its colour like a silhouette, which places limbs seen
+            against the trunk.
+        colour_levels: pyramid levels at which the colour terms are used.
     """
 
     levels: tuple[int, ...] = DEFAULT_LEVELS
@@ -142,15 +163,24 @@ class FitOptions:
     outline_weight: float = 1.0
     coverage_weight: float = 1.0
     edge_weight: float = 0.0
-    robust_scale_px: float | tuple[float, ...] = ROBUST_SCALE_PX
+    robust_scale_px: float | tuple[float, ...] | None = None
     group_weights: bool = True
     fit_body: bool = False
     torso: tuple[str, ...] | None = None
     seed: int = 0
     joint_prior: float = JOINT_PRIOR
+    colour_weight: float = COLOUR_WEIGHT
+    colour_levels: tuple[int, ...] = COLOUR_LEVELS
 
     def replace(self, **kw) -> "FitOptions":
         return replace(self, **kw)
+
+    @staticmethod
+    def refine(**kw) -> "FitOptions":
+        """Options for refining a pose that is already close (the tracker's key frames):
+        half and full resolution, all dofs at once, no limb search."""
+        base = FitOptions(levels=(1, 0), schedule=(("all",), ("all",)))
+        return base.replace(**kw) if kw else base
 
 
 @dataclass
@@ -250,6 +280,17 @@ _CROSS = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
 
 
 @dataclass
+class _ClassMask:
+    """Pixels of one colour class of parts in one view at one level."""
+
+    part_lut: np.ndarray   # (P + 1,) bool: label -> in this class
+    fg: np.ndarray         # (h, w) bool
+    sdf: np.ndarray
+    sdf_gx: np.ndarray
+    sdf_gy: np.ndarray
+
+
+@dataclass
 class _LevelView:
     camera: Camera
     fg: np.ndarray         # (h, w) bool
@@ -259,6 +300,153 @@ class _LevelView:
     edge_dt: np.ndarray | None = None
     edge_gx: np.ndarray | None = None
     edge_gy: np.ndarray | None = None
+    classes: list = field(default_factory=list)
+    fg_box: tuple[int, int, int, int] | None = None   # (y0, y1, x0, x1) of fg, None if empty
+
+    def __post_init__(self):
+        r = np.flatnonzero(self.fg.any(axis=1))
+        c = np.flatnonzero(self.fg.any(axis=0))
+        if len(r):
+            self.fg_box = (int(r[0]), int(r[-1]) + 1, int(c[0]), int(c[-1]) + 1)
+
+
+@dataclass(frozen=True)
+class PartColours:
+    """Colour model of every part, learnt from the views at a pose.
+
+    Attributes:
+        mean: (P, 3) median BGR colour of each part's interior pixels.
+        spread: (P, 3) robust standard deviation per channel (floored).
+        count: (P,) interior pixels used (0: no model).
+        classes: groups of part indices with indistinguishable colours.
+    """
+
+    mean: np.ndarray
+    spread: np.ndarray
+    count: np.ndarray
+    classes: list
+
+
+def part_colours(views: Sequence[np.ndarray], labels: Sequence[np.ndarray], masks: Sequence[np.ndarray],
+                 n_parts: int) -> PartColours:
+    """Robust colour of each part from the pixels it covers, and the colour classes.
+
+    Only interior pixels count (all four neighbours carry the same label) that
+    are foreground too; the median over all views outvotes a view in which a
+    misplaced part covers something else.
+    """
+    P = n_parts
+    mean = np.zeros((P, 3))
+    spread = np.full((P, 3), COLOUR_MIN_SPREAD)
+    count = np.zeros(P, np.int64)
+    samples: list[list[np.ndarray]] = [[] for _ in range(P)]
+    for v, lab, m in zip(views, labels, masks):
+        lab = np.asarray(lab)
+        same = np.ones(lab.shape, bool)
+        for dv, du in ((0, 1), (1, 0), (0, -1), (-1, 0)):
+            same &= np.roll(lab, (dv, du), axis=(0, 1)) == lab
+        ok = same & (lab > 0) & np.asarray(m, bool)
+        ok[0, :] = ok[-1, :] = ok[:, 0] = ok[:, -1] = False
+        vals = np.asarray(v, np.float64)[ok]
+        parts = lab[ok].astype(np.int64) - 1
+        for j in np.unique(parts):
+            samples[j].append(vals[parts == j])
+    for j in range(P):
+        if not samples[j]:
+            continue
+        x = np.concatenate(samples[j])
+        count[j] = len(x)
+        if len(x) < COLOUR_MIN_PIXELS:
+            count[j] = 0
+            continue
+        mean[j] = np.median(x, axis=0)
+        spread[j] = np.maximum(MAD_TO_SIGMA * np.median(np.abs(x - mean[j]), axis=0), COLOUR_MIN_SPREAD)
+    return PartColours(mean, spread, count, colour_classes(mean, spread, count))
+
+
+def colour_classes(mean: np.ndarray, spread: np.ndarray, count: np.ndarray) -> list[list[int]]:
+    """Group parts whose colours cannot be told apart (complete linkage).
+
+    Two parts are alike when their median colours differ by less than
+    :data:`COLOUR_MERGE_SIGMAS` typical spreads; a group only forms when all
+    its members are pairwise alike (no chaining through intermediate colours).
+    """
+    have = [j for j in range(len(count)) if count[j] > 0]
+    if not have:
+        return []
+    D = np.zeros((len(have), len(have)))
+    for a in range(len(have)):
+        for b in range(len(have)):
+            ja, jb = have[a], have[b]
+            typical = np.sqrt(np.mean((spread[ja] ** 2 + spread[jb] ** 2) / 2.0))
+            D[a, b] = np.linalg.norm(mean[ja] - mean[jb]) / typical
+    clusters = [[a] for a in range(len(have))]
+    while len(clusters) > 1:
+        best = None
+        for x in range(len(clusters)):
+            for y in range(x + 1, len(clusters)):
+                d = max(D[a, b] for a in clusters[x] for b in clusters[y])
+                if d < COLOUR_MERGE_SIGMAS and (best is None or d < best[0]):
+                    best = (d, x, y)
+        if best is None:
+            break
+        _, x, y = best
+        clusters[x] = clusters[x] + clusters[y]
+        del clusters[y]
+    return sorted(sorted(have[a] for a in c) for c in clusters)
+
+
+
+
+#: Consistency factor of the median absolute deviation for a Gaussian.
+MAD_TO_SIGMA = 1.4826
+
+
+def classify_colours(view: np.ndarray, fg: np.ndarray, colours: PartColours) -> np.ndarray:
+    """(H, W) int colour class of each foreground pixel (-1: none / background).
+
+    Each pixel takes the class of the nearest part colour (in spreads), unless
+    every part is further than :data:`COLOUR_OUTLIER_SIGMAS`; a 3x3 median of
+    the class image removes isolated pixels.
+    """
+    H, W = fg.shape
+    fg = np.asarray(fg, bool)
+    have = np.flatnonzero(colours.count > 0)
+    img = np.full((H, W), 255, np.uint8)
+    if len(have) == 0 or not fg.any():
+        return np.full((H, W), -1, np.int64)
+    x = np.asarray(view, np.float32)[fg][:, None, :]                 # (N, 1, 3)
+    d2 = (((x - colours.mean[have][None].astype(np.float32)) / colours.spread[have][None].astype(np.float32)) ** 2
+          ).sum(axis=2)                                               # (N, k)
+    best = np.argmin(d2, axis=1)
+    part_class = np.full(len(colours.count), -1, np.int64)
+    for c, members in enumerate(colours.classes):
+        part_class[members] = c
+    cls = part_class[have[best]]
+    cls[d2[np.arange(len(best)), best] > 3.0 * COLOUR_OUTLIER_SIGMAS**2] = -1
+    img[fg] = np.where(cls < 0, 255, cls).astype(np.uint8)
+    img = cv2.medianBlur(img, 3)
+    return np.where(img == 255, -1, img.astype(np.int64))
+
+
+def _class_masks(cameras, views, masks, labels, n_parts, level, colours: PartColours | None = None):
+    """Per view, the list of :class:`_ClassMask` at ``level`` (empty with fewer than two classes)."""
+    if colours is None:
+        colours = part_colours(views, labels, masks, n_parts)
+    out = []
+    if len(colours.classes) < 2:
+        return [[] for _ in cameras], colours
+    for v, m in zip(views, masks):
+        cls_img = classify_colours(v, m, colours)
+        lst = []
+        for c, members in enumerate(colours.classes):
+            lut = np.zeros(n_parts + 1, bool)
+            lut[np.asarray(members) + 1] = True
+            fg = downscale_mask(cls_img == c, level)
+            sdf, gx, gy = _smooth_gradients(signed_distance(fg))
+            lst.append(_ClassMask(lut, fg, sdf, gx, gy))
+        out.append(lst)
+    return out, colours
 
 
 def downscale_mask(mask: np.ndarray, level: int) -> np.ndarray:
@@ -345,32 +533,55 @@ def _world_gradient(cam: Camera, p_cam: np.ndarray, g_img: np.ndarray) -> np.nda
     return g_cam @ cam.R_world_cam.T
 
 
-def _view_terms(i: int, lv: _LevelView, labels: np.ndarray, depth: np.ndarray, n_parts: int,
-                options: FitOptions, use_edges: bool, scale_px: float) -> dict[str, np.ndarray]:
-    """Residuals of one view (see the module docstring)."""
-    cam = lv.camera
-    h, w = labels.shape
-    model = labels > 0
-    # outline: model pixels with a 4-neighbour in the background, image border excluded
+def _silhouette_terms(cam: Camera, model: np.ndarray, labels: np.ndarray, depth: np.ndarray,
+                      fg: np.ndarray, sdf: np.ndarray, sdf_gx: np.ndarray, sdf_gy: np.ndarray,
+                      outline_weight: float, coverage_weight: float, scale_px: float,
+                      offset: tuple[int, int] = (0, 0), border: tuple[bool, bool, bool, bool] = (True,) * 4
+                      ) -> list[tuple]:
+    """Outline and coverage residuals of one model region against one target mask.
+
+    All images may be a crop of the view whose top-left pixel is ``offset``
+    ``(u0, v0)``; ``border`` says which crop edges (top, bottom, left, right)
+    are image borders (model pixels there are not outline pixels).
+
+    Args:
+        model: (h, w) bool region of the model (its silhouette, or the pixels of
+            one colour class of parts).
+        labels, depth: the rendered region and depth images.
+        fg, sdf, sdf_gx, sdf_gy: the target mask, its (smoothed) signed distance
+            field and the field's gradients.
+
+    Returns:
+        chunks ``(r, w, part, p_world, g_world, scale)`` of (N,) / (N, 3) arrays.
+    """
+    chunks = []
+    # outline: model pixels with a 4-neighbour outside the region, image border excluded
+    u0, v0 = offset
     er = cv2.erode(model.astype(np.uint8), _CROSS, borderType=cv2.BORDER_REPLICATE)
     outline = model & (er == 0)
-    outline[0, :] = outline[-1, :] = False
-    outline[:, 0] = outline[:, -1] = False
-    chunks = []
+    if border[0]:
+        outline[0, :] = False
+    if border[1]:
+        outline[-1, :] = False
+    if border[2]:
+        outline[:, 0] = False
+    if border[3]:
+        outline[:, -1] = False
     vv, uu = np.nonzero(outline)
-    if len(uu) and options.outline_weight > 0:
+    if len(uu) and outline_weight > 0:
         idx, sw = _stride_sample(len(uu), MAX_OUTLINE_PER_VIEW)
         vv, uu = vv[idx], uu[idx]
         part = labels[vv, uu].astype(np.int64) - 1
-        p_cam, p_world = _points_from_pixels(cam, uu.astype(float), vv.astype(float), depth[vv, uu].astype(float))
-        r = lv.sdf[vv, uu].astype(float) + 0.5
-        g = np.stack([lv.sdf_gx[vv, uu], lv.sdf_gy[vv, uu]], 1).astype(float)
-        chunks.append((r, np.full(len(r), options.outline_weight * sw), part, p_world,
+        p_cam, p_world = _points_from_pixels(cam, (uu + u0).astype(float), (vv + v0).astype(float),
+                                             depth[vv, uu].astype(float))
+        r = sdf[vv, uu].astype(float) + 0.5
+        g = np.stack([sdf_gx[vv, uu], sdf_gy[vv, uu]], 1).astype(float)
+        chunks.append((r, np.full(len(r), outline_weight * sw), part, p_world,
                        _world_gradient(cam, p_cam, g), np.full(len(r), scale_px)))
-    # coverage: foreground pixels outside the model, pulled by their nearest model pixel
-    unc = lv.fg & ~model
+    # coverage: target pixels outside the region, pulled by their nearest region pixel
+    unc = fg & ~model
     qv, qu = np.nonzero(unc)
-    if len(qu) and model.any() and options.coverage_weight > 0:
+    if len(qu) and model.any() and coverage_weight > 0:
         idx, sw = _stride_sample(len(qu), MAX_COVERAGE_PER_VIEW)
         qv, qu = qv[idx], qu[idx]
         _, lab = cv2.distanceTransformWithLabels((~model).astype(np.uint8), cv2.DIST_L2, 5,
@@ -382,9 +593,42 @@ def _view_terms(i: int, lv: _LevelView, labels: np.ndarray, depth: np.ndarray, n
         dist = np.linalg.norm(d, axis=1)
         n = d / np.maximum(dist, 1e-9)[:, None]
         part = labels[mv, mu].astype(np.int64) - 1
-        p_cam, p_world = _points_from_pixels(cam, mu.astype(float), mv.astype(float), depth[mv, mu].astype(float))
-        chunks.append((dist, np.full(len(dist), options.coverage_weight * sw), part, p_world,
+        p_cam, p_world = _points_from_pixels(cam, (mu + u0).astype(float), (mv + v0).astype(float),
+                                             depth[mv, mu].astype(float))
+        chunks.append((dist, np.full(len(dist), coverage_weight * sw), part, p_world,
                        _world_gradient(cam, p_cam, -n), np.full(len(dist), scale_px)))
+    return chunks
+
+
+def _view_terms(i: int, lv: _LevelView, labels: np.ndarray, depth: np.ndarray, n_parts: int,
+                options: FitOptions, use_edges: bool, scale_px: float) -> dict[str, np.ndarray]:
+    """Residuals of one view (see the module docstring); computed in the box around model and foreground."""
+    cam = lv.camera
+    H, W = labels.shape
+    full_model = labels > 0
+    rows_any = np.flatnonzero(full_model.any(axis=1))
+    cols_any = np.flatnonzero(full_model.any(axis=0))
+    if len(rows_any) == 0:
+        return {}
+    y0, y1, x0, x1 = rows_any[0], rows_any[-1] + 1, cols_any[0], cols_any[-1] + 1
+    if lv.fg_box is not None:
+        y0, y1 = min(y0, lv.fg_box[0]), max(y1, lv.fg_box[1])
+        x0, x1 = min(x0, lv.fg_box[2]), max(x1, lv.fg_box[3])
+    y0, x0 = max(0, y0 - ROI_MARGIN), max(0, x0 - ROI_MARGIN)
+    y1, x1 = min(H, y1 + ROI_MARGIN), min(W, x1 + ROI_MARGIN)
+    roi = (slice(y0, y1), slice(x0, x1))
+    border = (y0 == 0, y1 == H, x0 == 0, x1 == W)
+    labels_c, depth_c = labels[roi], depth[roi]
+    model = full_model[roi]
+    chunks = _silhouette_terms(cam, model, labels_c, depth_c, lv.fg[roi], lv.sdf[roi], lv.sdf_gx[roi],
+                               lv.sdf_gy[roi], options.outline_weight, options.coverage_weight, scale_px,
+                               (x0, y0), border)
+    # colour classes: the same terms per group of similarly coloured parts
+    for cls in lv.classes:
+        region = cls.part_lut[labels_c]
+        chunks += _silhouette_terms(cam, region, labels_c, depth_c, cls.fg[roi], cls.sdf[roi], cls.sdf_gx[roi],
+                                    cls.sdf_gy[roi], options.colour_weight, options.colour_weight, scale_px,
+                                    (x0, y0), border)
     # edges: occluding contours inside the silhouette against image edges
     if use_edges and lv.edge_dt is not None:
         lab = labels.astype(np.int32)
@@ -733,8 +977,6 @@ class _Fitter:
         def evaluate(pose, body, rend):
             T = forward_kinematics(body, pose)
             terms = _evaluate(rend, lviews, T, self.P, opt, use_edges, scale_px)
-            if stage == "torso" and TORSO_TERMS == "torso":
-                terms = _subset(terms, self.torso[terms.part])
             return T, terms
 
         def weights(terms):
@@ -864,9 +1106,20 @@ def fit_pose(cameras: Sequence[Camera], body: Body, masks: Sequence[np.ndarray],
             schedule[k] = schedule[k] + ("body",)
     fitter = _Fitter(cameras, body, masks, views, init, options)
     labels_before = render_labels(body, cameras, init)
-    scales = np.broadcast_to(np.asarray(options.robust_scale_px, float), (len(options.levels),))
+    if options.robust_scale_px is None:
+        coarsest = ROBUST_SCALE_BY_LEVEL[max(ROBUST_SCALE_BY_LEVEL)]
+        scales = [ROBUST_SCALE_BY_LEVEL.get(lev, coarsest) for lev in options.levels]
+    else:
+        scales = np.broadcast_to(np.asarray(options.robust_scale_px, float), (len(options.levels),))
     for level, stages, scale_px in zip(options.levels, schedule, scales):
         lviews = _level_views(cameras, fitter.masks, level, views, options.edge_weight > 0)
+        if views is not None and options.colour_weight > 0 and level in options.colour_levels:
+            labels_now = render_labels(fitter.body, cameras, fitter.pose)
+            per_view, colours = _class_masks(cameras, views, fitter.masks, labels_now, fitter.P, level)
+            for lv, cl in zip(lviews, per_view):
+                lv.classes = cl
+            log.debug("fit-init: level %d colour classes %s", level,
+                      [[body.names[j] for j in c] for c in colours.classes])
         for stage in stages:
             fitter.run_stage(level, lviews, stage, int(options.iterations.get(stage, DEFAULT_ITERATIONS["all"])),
                              float(scale_px))

@@ -152,10 +152,13 @@ def _print_table(names, before, after, stream=None) -> None:
               help="Write <camera>_before.png / <camera>_after.png overlays here.")
 @click.option("--edges", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
               help="Weight of the image-edge term (0 = silhouettes only).")
+@click.option("--colours/--no-colours", default=True, show_default=True,
+              help="Also fit groups of similarly coloured parts to the pixels of their colour "
+                   "(places limbs seen against the trunk).")
 @click.option("--json", "as_json", is_flag=True, help="Print the IoU report as JSON instead of a table.")
 @click.option("-o", "--output", required=True, help="Initial pose (.jsonl, one line), - for stdout.")
 def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, frame, background,
-                 fit_body_path, overlay_dir, edges, as_json, output):
+                 fit_body_path, overlay_dir, edges, colours, as_json, output):
     """Fit the body model to frame --frame of the VIDEO(s) of a calibrated RIG.
 
     From a rough guess (a pose file, a YAML description, or --at/--heading/
@@ -212,8 +215,9 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
     else:
         init = load_guess(body, guess_path, frame, overrides)
 
-    opts = FitOptions(fit_body=fit_body_path is not None, edge_weight=edges)
-    res = fit_pose(cams, body, masks, init, opts, views=views if edges > 0 else None)
+    opts = FitOptions(fit_body=fit_body_path is not None, edge_weight=edges,
+                      colour_weight=FitOptions().colour_weight if colours else 0.0)
+    res = fit_pose(cams, body, masks, init, opts, views=views)
     status = "ok" if float(np.mean(res.iou_after)) >= MIN_GOOD_IOU else "poor_fit"
     if status != "ok":
         log.warning("poor fit: mean silhouette IoU %.2f < %.2f (check the overlays and the guess)",
