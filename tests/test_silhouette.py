@@ -1,0 +1,155 @@
+"""Background subtraction (shadows, noise, morphology) and signed distance fields."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from mvtrack.errors import InputError
+from mvtrack.silhouette import (Background, SilhouetteOptions, background_from_frames, clean_mask,
+                                colour_distortion, foreground_mask, foreground_masks, iou, raw_foreground,
+                                sample_indices, signed_distance)
+
+H, W = 240, 320
+
+
+def textured_background(rng, noise=0.0):
+    yy, xx = np.mgrid[0:H, 0:W]
+    base = 120 + 40 * np.sin(xx / 15.0) * np.cos(yy / 11.0)
+    bg = np.stack([base, base + 10 * np.sin(yy / 7.0), base - 10 * np.cos(xx / 9.0)], 2)
+    return np.clip(bg + rng.normal(0, noise, bg.shape), 0, 255)
+
+
+def person_mask():
+    """A body-like silhouette: trunk, head, two legs and one thin (3 px) arm."""
+    m = np.zeros((H, W), np.uint8)
+    cv2.ellipse(m, (160, 110), (22, 45), 0, 0, 360, 1, -1)
+    cv2.circle(m, (160, 52), 13, 1, -1)
+    cv2.rectangle(m, (146, 150), (156, 215), 1, -1)
+    cv2.rectangle(m, (164, 150), (174, 215), 1, -1)
+    cv2.rectangle(m, (188, 80), (190, 140), 1, -1)      # a thin arm, 3 px wide, apart from the trunk
+    return m.astype(bool)
+
+
+def frame_with(bg, mask, colour, rng, noise):
+    img = bg.copy()
+    img[mask] = colour
+    return np.clip(img + rng.normal(0, noise, img.shape), 0, 255).astype(np.uint8)
+
+
+def test_sample_indices_spread_over_the_video():
+    assert sample_indices(0) == []
+    assert sample_indices(5, 25) == [0, 1, 2, 3, 4]
+    idx = sample_indices(1000, 25)
+    assert len(idx) == 25 and idx[0] == 0 and idx[-1] == 999
+
+
+def test_temporal_median_removes_a_moving_subject(rng):
+    bg = textured_background(rng)
+    frames = []
+    for k in range(9):
+        m = np.zeros((H, W), bool)
+        m[100:150, 20 + 30 * k: 45 + 30 * k] = True      # the subject walks across
+        frames.append(frame_with(bg, m, (20, 200, 30), rng, 2.0))
+    model = background_from_frames(frames)
+    assert np.abs(model.mean - bg).max() < 12.0
+    assert model.sigma is not None and np.median(model.sigma) < 4.0
+    # one frame: no per-pixel noise
+    assert background_from_frames(frames[:1]).sigma is None
+
+
+def test_background_errors():
+    with pytest.raises(InputError, match="no frames"):
+        background_from_frames([])
+    with pytest.raises(InputError, match="different sizes"):
+        background_from_frames([np.zeros((4, 4, 3), np.uint8), np.zeros((5, 4, 3), np.uint8)])
+    with pytest.raises(InputError, match="the frame 4x4"):
+        foreground_mask(np.zeros((4, 4, 3), np.uint8), Background(np.zeros((5, 5, 3), np.float32)))
+
+
+@pytest.mark.parametrize("colour", [(40, 60, 200), (200, 180, 40), (30, 30, 30), (230, 230, 230)])
+def test_foreground_of_a_noisy_frame(rng, colour):
+    bg = textured_background(rng, 0.0)
+    truth = person_mask()
+    frame = frame_with(bg, truth, colour, rng, 4.0)
+    bg_frame = np.clip(bg + rng.normal(0, 4.0, bg.shape), 0, 255).astype(np.uint8)
+    m = foreground_mask(frame, Background(bg_frame.astype(np.float32)))
+    assert iou(m, truth) > 0.97
+    assert m[80:141, 188:191].mean() > 0.9              # the thin arm survives
+
+
+def test_shadows_are_background_dark_objects_are_not(rng):
+    bg = textured_background(rng, 0.0)
+    truth = person_mask()
+    img = bg.copy()
+    shadow = np.zeros((H, W), bool)
+    shadow[200:235, 100:260] = True                      # a cast shadow on the floor
+    img[shadow] *= 0.7
+    img[truth] = bg[truth] * 0.25                        # a dark (same-hue) subject
+    frame = np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+    m = foreground_mask(frame, Background(bg.astype(np.float32)))
+    assert m[shadow & ~truth].mean() < 0.02
+    assert iou(m, truth) > 0.95
+    # with shadows disabled the shadow is foreground
+    m2 = foreground_mask(frame, Background(bg.astype(np.float32)), SilhouetteOptions(shadow_min_brightness=1.0))
+    assert m2[shadow & ~truth].mean() > 0.9
+
+
+def test_colour_distortion_splits_brightness_and_chroma():
+    B = np.full((1, 2, 3), 100.0)
+    I = np.array([[[50.0, 50.0, 50.0], [100.0, 100.0, 160.0]]])
+    alpha, cd = colour_distortion(I, B)
+    assert alpha[0, 0] == pytest.approx(0.5, abs=1e-3) and cd[0, 0] == pytest.approx(0.0, abs=0.1)
+    assert cd[0, 1] > 40
+
+
+def test_clean_mask_drops_speckles_and_fills_pinholes():
+    truth = person_mask()
+    m = truth.copy()
+    m[10, 10] = m[30, 300] = True                        # speckles
+    m[110, 160] = m[100, 155] = False                    # pinholes in the trunk
+    out = clean_mask(m)
+    assert not out[10, 10] and not out[30, 300]
+    assert out[110, 160] and out[100, 155]
+    # a real gap between arm and trunk stays open
+    assert not out[110, 185]
+
+
+def test_raw_foreground_needs_a_difference(rng):
+    bg = textured_background(rng, 0.0).astype(np.float32)
+    assert not raw_foreground(bg.astype(np.uint8), Background(bg)).any()
+
+
+def test_foreground_masks_checks_counts(rng):
+    bg = textured_background(rng).astype(np.float32)
+    with pytest.raises(InputError, match="2 views but 1 backgrounds"):
+        foreground_masks([bg, bg], [Background(bg)])
+
+
+def test_signed_distance_of_a_disc():
+    yy, xx = np.mgrid[0:101, 0:101]
+    r = np.hypot(xx - 50, yy - 50)
+    disc = r <= 20.0
+    d = signed_distance(disc)
+    # pixels next to the boundary read -1/2 inside and +1/2 outside
+    inside_edge = disc & (cv2.erode(disc.astype(np.uint8), np.ones((3, 3), np.uint8)) == 0)
+    assert np.allclose(d[inside_edge], -0.5, atol=0.45)
+    assert d[50, 50] == pytest.approx(-20.0, abs=0.6)
+    far = r > 25
+    np.testing.assert_allclose(d[far], r[far] - 20.0, atol=0.75)
+    assert (d[disc] < 0).all() and (d[~disc] > 0).all()
+
+
+def test_signed_distance_empty_and_full():
+    assert (signed_distance(np.zeros((4, 5), bool)) > 0).all()
+    assert (signed_distance(np.ones((4, 5), bool)) < 0).all()
+
+
+def test_iou():
+    a = np.zeros((4, 4), bool)
+    b = a.copy()
+    assert iou(a, b) == 1.0
+    a[:2] = True
+    b[1:3] = True
+    assert iou(a, b) == pytest.approx(4 / 12)
