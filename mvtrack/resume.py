@@ -19,7 +19,7 @@ bit for bit, on the same machine and software):
   (:data:`mvtrack.tracker.RESIDUAL_HISTORY` of them, the initial line
   excluded); the loss state follows from the status and flags of the last
   written frame (a lost or diverged frame is followed by ``lost`` frames until
-  a recovery).
+  a recovery); a camera frozen in the last frame is stale in the next one.
 - Random point subsets (``max_points``) are seeded per frame from
   ``(seed, frame)``, not from a generator that runs through the sequence.
 - Nothing else is carried: the reference image is the video frame itself
@@ -36,7 +36,7 @@ from __future__ import annotations
 import logging
 import os
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -83,6 +83,7 @@ class ResumeState:
         history: written residuals of the last ok tracked frames (oldest first).
         lost: the last frame started or continued a loss (the following frames stay lost
             until recovered; :func:`mvtrack.tracker.starts_loss`).
+        flags: the flags of the last frame (views frozen there are stale in the next pair).
         truncated: characters of a cut-off last line that were removed.
     """
 
@@ -92,6 +93,7 @@ class ResumeState:
     T_prev: np.ndarray | None
     history: list
     lost: bool
+    flags: list = field(default_factory=list)
     truncated: int = 0
 
 
@@ -152,4 +154,5 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
         return None
     return ResumeState(frame=last.frame, n_written=n, T=last.T_array(body, path),
                        T_prev=None if prev is None else prev.T_array(body, path), history=list(history),
-                       lost=starts_loss(last.status, last.extra.get("flags", [])), truncated=cut)
+                       lost=starts_loss(last.status, last.extra.get("flags", [])),
+                       flags=list(last.extra.get("flags", [])), truncated=cut)

@@ -152,7 +152,10 @@ class FrameResult:
     timings: dict             # ms: render, build, solve (gradients and io added by track)
 
     def extra(self) -> dict:
-        return {"residual": round(self.residual, 4), "residual_start": round(self.residual_start, 4),
+        def num(v):  # JSON has no NaN: a residual without equations is null
+            return round(float(v), 4) if np.isfinite(v) else None
+
+        return {"residual": num(self.residual), "residual_start": num(self.residual_start),
                 "n_equations": self.n_equations, "iterations": self.iterations,
                 "cond": float(f"{self.cond:.4g}") if np.isfinite(self.cond) else None,
                 "flags": list(self.flags),
@@ -299,6 +302,8 @@ class Tracker:
         #: views left out of the current frame pair (index -> why) and their flags; see check_views
         self.skip: dict[int, str] = {}
         self.view_flags: set[str] = set()
+        #: views frozen in the last frame pair: their reference image is a stale repeat
+        self.stale: set[int] = set()
 
     # ---- images ----------------------------------------------------------------
     def prepare(self, views) -> list[np.ndarray]:
@@ -322,8 +327,10 @@ class Tracker:
 
         A view is ``blank`` when its reference or next image is flat (a camera that went
         black), ``frozen`` when its image did not change at all while other views did (a
-        stalled camera repeating its frame). Frames whose views are all unchanged are flagged
-        ``duplicate_frame`` (a still scene, or a capture that repeated the whole frame).
+        stalled camera repeating its frame), ``stale`` in the first pair after it was frozen
+        (its reference image is the repeat, not the reference frame's). Frames whose views are
+        all unchanged are flagged ``duplicate_frame`` (a still scene, or a capture that repeated
+        the whole frame).
         """
         ref, nxt = self.ref_images, self.next_images
         skip = {vi: "blank" for vi in range(len(ref))
@@ -336,6 +343,8 @@ class Tracker:
             flags.add("duplicate_frame")
         else:
             skip.update({vi: "frozen" for vi in same})
+        skip.update({vi: "stale" for vi in self.stale if vi not in skip})
+        self.stale = {vi for vi, why in skip.items() if why == "frozen"}
         self.skip = skip
         self.view_flags = flags | {f"{why}:{self.cameras[vi].name}" for vi, why in skip.items()}
         return skip
@@ -718,6 +727,7 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
     if resume is not None:
         prev_pose = None if resume.T_prev is None else pose_from_world(body, resume.T_prev)
         history, lost = list(resume.history), resume.lost
+        tracker.stale = {vi for vi, c in enumerate(tracker.cameras) if f"frozen:{c.name}" in resume.flags}
     frame = first_frame
     n = 0
     while True:
