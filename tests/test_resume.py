@@ -1,0 +1,248 @@
+"""``mvtrack track --resume``: a run killed mid-way and resumed equals an uninterrupted run.
+
+The determinism the tracker must have (see :mod:`mvtrack.resume`): everything
+carried from frame to frame is what the output file holds, so the frames
+appended after a resume are *bit-identical* to an uninterrupted run's (every
+key of every line but the wall-clock ``timings``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mvtrack.bench.memory import synth_capture
+from mvtrack.cli import main
+from mvtrack.posefile import PoseFrame, PoseReader, parse_pose_line
+from mvtrack.resume import as_written, load_state
+
+N_FRAMES = 60
+#: Lines the killed run must have written before it is killed (of N_FRAMES).
+KILL_AFTER = 10
+PROCESS_TIMEOUT_S = 120
+
+
+@pytest.fixture(scope="module")
+def cap(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("resume") / "a capture folder"
+    return synth_capture(folder, N_FRAMES, truth=False)
+
+
+def track_args(cap, out, *extra):
+    return ["track", cap["rig"], *cap["videos"], "--body", cap["body"], "--init", cap["init"], "-o", str(out),
+            *extra]
+
+
+def lines_of(path) -> list[dict]:
+    """The JSON objects of a pose file, without the wall-clock timings."""
+    out = []
+    with open(path, encoding="utf-8") as fh:
+        for line in fh:
+            obj = json.loads(line)
+            obj.pop("timings", None)
+            out.append(obj)
+    return out
+
+
+def count_lines(path) -> int:
+    try:
+        with open(path, "rb") as fh:
+            return fh.read().count(b"\n")
+    except FileNotFoundError:
+        return 0
+
+
+def start_track(cap, out, *extra):
+    return subprocess.Popen([sys.executable, "-m", "mvtrack", "-q", *track_args(cap, out, *extra)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def interrupt_after(proc, out, n_lines: int, sig) -> tuple[int, str]:
+    """Send ``sig`` once ``out`` has ``n_lines`` complete lines; (exit code, stderr)."""
+    deadline = time.monotonic() + PROCESS_TIMEOUT_S
+    while count_lines(out) < n_lines:
+        assert proc.poll() is None, f"track ended before it could be interrupted: {proc.stderr.read()}"
+        assert time.monotonic() < deadline
+        time.sleep(0.001)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=PROCESS_TIMEOUT_S)
+    return proc.returncode, err
+
+
+@pytest.fixture(scope="module")
+def full(cap, tmp_path_factory):
+    """The uninterrupted run (a process of its own, like the killed one)."""
+    out = tmp_path_factory.mktemp("full") / "full run.jsonl"
+    proc = start_track(cap, out)
+    _, err = proc.communicate(timeout=PROCESS_TIMEOUT_S)
+    assert proc.returncode == 0, err
+    rows = lines_of(out)
+    assert len(rows) == N_FRAMES and [r["frame"] for r in rows] == list(range(N_FRAMES))
+    assert sum(r["status"] == "ok" for r in rows) == N_FRAMES
+    return out, rows
+
+
+def test_sigkill_mid_run_then_resume_equals_uninterrupted_run(cap, full, tmp_path):
+    out = tmp_path / "killed run.jsonl"
+    rc, _ = interrupt_after(start_track(cap, out), out, KILL_AFTER, signal.SIGKILL)
+    assert rc == -signal.SIGKILL
+    # what a kill leaves is a valid prefix of the result (the streamed lines are flushed)
+    kept = list(PoseReader(out))
+    assert KILL_AFTER <= len(kept) < N_FRAMES
+    assert [f.frame for f in kept] == list(range(len(kept)))
+    assert lines_of(out)[:len(kept)] == full[1][:len(kept)]
+    # and a write cut by the kill: a partial line at the end
+    next_line = open(full[0], encoding="utf-8").read().splitlines()[len(kept)]
+    with open(out, "a", encoding="utf-8") as fh:
+        fh.write(next_line[:150])
+    proc = start_track(cap, out, "--resume")
+    _, err = proc.communicate(timeout=PROCESS_TIMEOUT_S)
+    assert proc.returncode == 0, err
+    assert "removed a cut-off last line" in err
+    assert lines_of(out) == full[1]           # bit-identical poses, statuses, residuals, flags
+
+
+def test_ctrl_c_then_resume(cap, full, tmp_path):
+    out = tmp_path / "interrupted.jsonl"
+    rc, err = interrupt_after(start_track(cap, out), out, KILL_AFTER, signal.SIGINT)
+    assert rc == 130 and err.strip().splitlines()[-1] == "mvtrack track: interrupted"
+    n = len(list(PoseReader(out, strict=True)))   # complete lines only, closed cleanly
+    assert KILL_AFTER <= n < N_FRAMES
+    res = CliRunner().invoke(main, ["-q", *track_args(cap, out, "--resume")])
+    assert res.exit_code == 0, res.output
+    assert lines_of(out) == full[1]
+
+
+def test_resume_extends_a_shorter_run_and_leaves_a_complete_one_alone(cap, full, tmp_path):
+    out = tmp_path / "poses.jsonl"
+    runner = CliRunner()
+    res = runner.invoke(main, ["-q", *track_args(cap, out, "--frames", "12")])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(main, ["-q", *track_args(cap, out, "--resume", "--frames", "12")])
+    assert res.exit_code == 0 and count_lines(out) == 12     # already complete: nothing appended
+    res = runner.invoke(main, ["-q", *track_args(cap, out, "--resume", "--frames", "30")])
+    assert res.exit_code == 0, res.output
+    assert lines_of(out) == full[1][:30]
+    res = runner.invoke(main, ["-q", *track_args(cap, out, "--resume")])
+    assert res.exit_code == 0, res.output
+    assert lines_of(out) == full[1]
+    before = out.read_bytes()
+    res = runner.invoke(main, ["-q", *track_args(cap, out, "--resume")])
+    assert res.exit_code == 0 and out.read_bytes() == before
+
+
+def test_resume_without_an_output_tracks_from_the_start(cap, full, tmp_path):
+    out = tmp_path / "new" / "poses.jsonl"
+    res = CliRunner().invoke(main, ["-q", *track_args(cap, out, "--resume", "--frames", "8")])
+    assert res.exit_code == 0, res.output
+    assert lines_of(out) == full[1][:8]
+
+
+def one_error_line(res) -> str:
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1, res.stderr
+    return lines[0]
+
+
+def test_resume_refuses_an_output_of_another_run(cap, full, tmp_path):
+    runner = CliRunner()
+    other = tmp_path / "other start.jsonl"
+    rows = open(full[0], encoding="utf-8").read().splitlines(keepends=True)
+    other.write_text("".join(rows[5:9]))
+    res = runner.invoke(main, ["-q", *track_args(cap, other, "--resume")])
+    assert res.exit_code == 3
+    assert one_error_line(res) == (f"mvtrack track: error: {other}: cannot resume: first frame is frame 5, "
+                                   "expected frame 0 (an output of track --start 0?)")
+    assert other.read_text() == "".join(rows[5:9])
+    gap = tmp_path / "gap.jsonl"
+    gap.write_text("".join(rows[:3] + rows[4:6]))
+    res = runner.invoke(main, ["-q", *track_args(cap, gap, "--resume")])
+    assert res.exit_code == 3 and "cannot resume: line 4 is frame 4, expected frame 3" in one_error_line(res)
+    moved = tmp_path / "moved.jsonl"
+    f0 = parse_pose_line(rows[0])
+    for T in f0.parts.values():
+        T[:3, 3] += [0.05, 0, 0]
+    moved.write_text(f0.to_json() + "\n" + "".join(rows[1:4]))
+    res = runner.invoke(main, ["-q", *track_args(cap, moved, "--resume")])
+    assert res.exit_code == 3
+    assert one_error_line(res) == (f"mvtrack track: error: {moved}: cannot resume: its first frame is not the "
+                                   "initial pose given by --init (an output of another run?)")
+    res = runner.invoke(main, ["-q", *track_args(cap, "-", "--resume")])
+    assert res.exit_code == 2 and "--resume continues an output file" in res.output
+
+
+def test_resume_keeps_the_loss_state(tmp_path):
+    """Frames after a loss stay lost across a resume (the state is the last written status)."""
+    rng = np.random.default_rng(5)
+
+    def noise(i, views):
+        return [rng.integers(0, 256, v.shape, dtype=np.uint8) for v in views] if 10 <= i < 12 else views
+
+    cap = synth_capture(tmp_path / "noisy", 24, edit=noise, truth=False)
+    runner = CliRunner()
+    whole, part = tmp_path / "whole.jsonl", tmp_path / "part.jsonl"
+    assert runner.invoke(main, ["-q", *track_args(cap, whole)]).exit_code == 0
+    rows = lines_of(whole)
+    assert all(r["status"] == "ok" for r in rows[:10])
+    assert all(r["status"] != "ok" for r in rows[10:])
+    assert all("after_loss" in r["flags"] for r in rows[13:])
+    part.write_text("".join(open(whole, encoding="utf-8").read().splitlines(keepends=True)[:15]))
+    assert load_state(part, _body(), 0).lost
+    assert runner.invoke(main, ["-q", *track_args(cap, part, "--resume")]).exit_code == 0
+    assert lines_of(part) == rows
+
+
+def test_resume_right_after_a_stalled_camera(tmp_path):
+    """The view frozen in the last kept frame is stale in the first resumed pair, as uninterrupted."""
+    held = {}
+
+    def stall(i, views):
+        if i == 4:
+            held["v"] = views[2].copy()
+        if 5 <= i <= 8:
+            views[2] = held["v"]
+        return views
+
+    cap = synth_capture(tmp_path / "stalled", 14, edit=stall, truth=False)
+    runner = CliRunner()
+    whole, part = tmp_path / "whole.jsonl", tmp_path / "part.jsonl"
+    assert runner.invoke(main, ["-q", *track_args(cap, whole)]).exit_code == 0
+    rows = lines_of(whole)
+    assert "frozen:cam3" in rows[8]["flags"] and "stale:cam3" in rows[9]["flags"]
+    part.write_text("".join(open(whole, encoding="utf-8").read().splitlines(keepends=True)[:9]))
+    assert runner.invoke(main, ["-q", *track_args(cap, part, "--resume")]).exit_code == 0
+    assert lines_of(part) == rows
+
+
+def _body():
+    from mvtrack.body import load_default_body
+
+    return load_default_body()
+
+
+rotvecs = st.lists(st.floats(-4.0, 4.0, allow_nan=False), min_size=3, max_size=3)
+
+
+@settings(max_examples=40, deadline=None)
+@given(w=st.lists(rotvecs, min_size=12, max_size=12), t=rotvecs,
+       scale=st.sampled_from([1e-12, 1e-6, 1.0, 1e3]))
+def test_as_written_is_what_the_reader_gives_back(w, t, scale):
+    """The tracker continues from exactly the transforms a resumed run reads back."""
+    from mvtrack.kinematics import Pose, forward_kinematics
+    from mvtrack.rotations import exp_so3
+
+    body = _body()
+    pose = Pose(np.stack([exp_so3(np.array(v)) for v in w]), np.array(t) * scale)
+    T = forward_kinematics(body, pose)
+    back = parse_pose_line(PoseFrame.from_T(3, 0.1, "ok", body, T).to_json()).T_array(body)
+    assert np.array_equal(as_written(T), back)
