@@ -874,8 +874,9 @@ def walk_script(duration: float, velocity: float = WALK_VELOCITY, step: float = 
         "forearm_r": [(0.0, -6.0, 0.0, 10.0)],
         "forearm_l": [(0.0, 6.0, 0.0, -10.0)],
     }
-    crouch = [(0.0, 0.0), (t0, 0.0), (t0 + Ts, 0.015), (max(t_end_walk, t0 + Ts), 0.015),
-              (max(t_end_walk, t0 + Ts) + 0.4, 0.0), (max(duration, t_end_walk + 0.5), 0.0)]
+    crouch = [(0.0, 0.0)]
+    if n >= 1:  # walking knees bend a little more than standing ones
+        crouch += [(t0, 0.0), (t0 + Ts, 0.015), (t_end_walk, 0.015), (t_end_walk + 0.4, 0.0)]
     return Script(duration, root, crouch, joints, arms, legs)
 
 
