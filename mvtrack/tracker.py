@@ -76,6 +76,9 @@ LOST_RESIDUAL_RATIO = 3.0
 LOST_RESIDUAL_FLOOR = 8.0
 #: Good frames whose residuals form that reference.
 RESIDUAL_HISTORY = 30
+#: Damping of the per-part, per-view brightness gain and offset (fraction of their diagonal);
+#: 0 = off, the default: measured worse on the simulated pitch and arm lift (31.9 -> 29.9..46.7 mm).
+PHOTOMETRIC_PRIOR = 0.0
 #: Damped-velocity factor of the motion prediction (measured; see README).
 PREDICT_DAMPING = 0.7
 #: A pose jump (the frame is 'diverged'): motion within one frame faster than a human body moves:
@@ -102,6 +105,9 @@ class TrackOptions:
             (None: the standard constant of the function).
         per_part_scale: one robust scale per part (a fast limb's residuals are
             not discounted against a still torso's).
+        photometric: > 0 estimates a brightness gain and offset per part and view
+            with the motion (shading, exposure), damped by this fraction of their
+            diagonal; 0 = the paper's plain brightness constancy.
         coarse_extra_iterations: further iterations on each level but the finest
             (cheap: a level has a quarter of the points of the next finer one).
         predict: start each frame from a damped constant-velocity prediction.
@@ -119,6 +125,7 @@ class TrackOptions:
     robust: str = "huber"
     robust_k: float | None = None
     per_part_scale: bool = True
+    photometric: float = PHOTOMETRIC_PRIOR
     coarse_extra_iterations: int = 0
     predict: bool = True
     predict_damping: float = PREDICT_DAMPING
@@ -429,7 +436,7 @@ class Tracker:
                 continue
             eq.accumulate(self.ne, pts, T, self.T_cam_world[vi], self.next_images[vi].cameras[lev].K,
                           self.next_images[vi].stacks[lev], self.kind, robust_c, self.resid[vi][lev],
-                          do_matrix)
+                          do_matrix, self.options.photometric)
 
     def extract(self, T_ref: np.ndarray, renders) -> list[list[eq.PointSet]]:
         """Model points per view and level from the renders at the reference pose."""
@@ -581,6 +588,12 @@ def starts_loss(status: str, flags) -> bool:
     flags = set(flags)
     return not (status == STATUS_DIVERGED and "ill_conditioned" in flags
                 and not flags & {"residual_grew", "pose_jump", "nonfinite", "singular"})
+
+
+def _flag_jump(res: FrameResult, pose_a: Pose, pose_b: Pose, fps: float) -> None:
+    if res.status == STATUS_OK and pose_jump(pose_a, pose_b, fps):
+        res.status = STATUS_DIVERGED
+        res.flags = sorted(set(res.flags) | {"pose_jump"})
 
 
 def pose_jump(pose_a: Pose, pose_b: Pose, fps: float) -> bool:
@@ -759,9 +772,11 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
                 delta_pred = options.predict_damping * increment_between(body, prev_pose, pose)
             tracker.check_views()
             new_pose, res = tracker.solve_frame(pose, renders, delta_pred)
+            _flag_jump(res, pose, new_pose, fps)
             if res.status == STATUS_DIVERGED and delta_pred is not None:
                 # the prediction may have thrown the solve off: retry from the reference pose
                 new_pose2, res2 = tracker.solve_frame(pose, renders, None)
+                _flag_jump(res2, pose, new_pose2, fps)
                 if res2.status == STATUS_OK or res2.residual < res.residual:
                     new_pose, res = new_pose2, res2
                     res.flags = sorted(set(res.flags) | {"retried"})
@@ -769,9 +784,6 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
                     res.residual > LOST_RESIDUAL_RATIO * max(float(np.median(history)), LOST_RESIDUAL_FLOOR):
                 res.status = STATUS_LOST
                 res.flags = sorted(set(res.flags) | {"residual_high"})
-            if res.status == STATUS_OK and pose_jump(pose, new_pose, fps):
-                res.status = STATUS_DIVERGED
-                res.flags = sorted(set(res.flags) | {"pose_jump"})
             if lost and res.status == STATUS_OK:
                 # a frame-to-frame residual cannot tell a re-acquired body from a model resting on the
                 # background: without a recovery (a key-frame re-fit), frames after a loss stay lost
