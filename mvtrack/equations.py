@@ -302,8 +302,13 @@ def _robust_weight(kind, c, r):
 
 @njit(cache=True, fastmath=True, nogil=True)
 def _accumulate_kernel(p_part, ref, wstat, part_start, T_world_part, R_cw, t_cw, fx, fy, cx, cy,
-                       stack, robust_kind, robust_c, do_matrix, M, vec, stats, resid):
-    """One view: residuals into ``resid`` and, when ``do_matrix``, blocks into M (P,6,6), vec (P,6)."""
+                       stack, robust_kind, robust_c, do_matrix, photo_prior, M, vec, stats, resid):
+    """One view: residuals into ``resid`` and, when ``do_matrix``, blocks into M (P,6,6), vec (P,6).
+
+    ``photo_prior > 0``: a brightness gain and offset of each part in this view are
+    unknowns too, eliminated in place (Schur complement), damped by ``photo_prior``
+    times their own diagonal.
+    """
     h = stack.shape[0]
     w = stack.shape[1]
     umax = w - 1.0
@@ -342,6 +347,11 @@ def _accumulate_kernel(p_part, ref, wstat, part_start, T_world_part, R_cw, t_cw,
         a33 = 0.0; a34 = 0.0; a35 = 0.0  # noqa: E702
         a44 = 0.0; a45 = 0.0; a55 = 0.0  # noqa: E702
         b0 = 0.0; b1 = 0.0; b2 = 0.0; b3 = 0.0; b4 = 0.0; b5 = 0.0  # noqa: E702
+        # photometric unknowns (gain on ref, offset): S = sum om w z^T, Z = sum om z z^T, t = sum om z (-r)
+        # with z = (-ref, -1)
+        sa0 = 0.0; sa1 = 0.0; sa2 = 0.0; sa3 = 0.0; sa4 = 0.0; sa5 = 0.0  # noqa: E702
+        sb0 = 0.0; sb1 = 0.0; sb2 = 0.0; sb3 = 0.0; sb4 = 0.0; sb5 = 0.0  # noqa: E702
+        zaa = 0.0; zab = 0.0; zbb = 0.0; ta = 0.0; tb = 0.0  # noqa: E702
         for k in range(s0, s1):
             px = p_part[k, 0]
             py = p_part[k, 1]
@@ -411,6 +421,43 @@ def _accumulate_kernel(p_part, ref, wstat, part_start, T_world_part, R_cw, t_cw,
             nr = -r
             b0 += oe0 * nr; b1 += oe1 * nr; b2 += oe2 * nr  # noqa: E702
             b3 += om0 * nr; b4 += om1 * nr; b5 += om2 * nr  # noqa: E702
+            if photo_prior > 0.0:
+                za = -ref[k]
+                sa0 += oe0 * za; sa1 += oe1 * za; sa2 += oe2 * za  # noqa: E702
+                sa3 += om0 * za; sa4 += om1 * za; sa5 += om2 * za  # noqa: E702
+                sb0 -= oe0; sb1 -= oe1; sb2 -= oe2; sb3 -= om0; sb4 -= om1; sb5 -= om2  # noqa: E702
+                zaa += om * za * za
+                zab -= om * za
+                zbb += om
+                ta += om * za * nr
+                tb -= om * nr
+        if do_matrix and photo_prior > 0.0 and zbb > 0.0:
+            # eliminate the photometric unknowns: M -= S Z^-1 S^T, v -= S Z^-1 t
+            d_aa = zaa * (1.0 + photo_prior)
+            d_bb = zbb * (1.0 + photo_prior)
+            det = d_aa * d_bb - zab * zab
+            if det > 0.0:
+                i_aa = d_bb / det
+                i_bb = d_aa / det
+                i_ab = -zab / det
+                # Q = S Z^-1 (6 x 2)
+                q0a = sa0 * i_aa + sb0 * i_ab; q0b = sa0 * i_ab + sb0 * i_bb  # noqa: E702
+                q1a = sa1 * i_aa + sb1 * i_ab; q1b = sa1 * i_ab + sb1 * i_bb  # noqa: E702
+                q2a = sa2 * i_aa + sb2 * i_ab; q2b = sa2 * i_ab + sb2 * i_bb  # noqa: E702
+                q3a = sa3 * i_aa + sb3 * i_ab; q3b = sa3 * i_ab + sb3 * i_bb  # noqa: E702
+                q4a = sa4 * i_aa + sb4 * i_ab; q4b = sa4 * i_ab + sb4 * i_bb  # noqa: E702
+                q5a = sa5 * i_aa + sb5 * i_ab; q5b = sa5 * i_ab + sb5 * i_bb  # noqa: E702
+                a00 -= q0a * sa0 + q0b * sb0; a01 -= q0a * sa1 + q0b * sb1; a02 -= q0a * sa2 + q0b * sb2  # noqa: E702
+                a03 -= q0a * sa3 + q0b * sb3; a04 -= q0a * sa4 + q0b * sb4; a05 -= q0a * sa5 + q0b * sb5  # noqa: E702
+                a11 -= q1a * sa1 + q1b * sb1; a12 -= q1a * sa2 + q1b * sb2; a13 -= q1a * sa3 + q1b * sb3  # noqa: E702
+                a14 -= q1a * sa4 + q1b * sb4; a15 -= q1a * sa5 + q1b * sb5  # noqa: E702
+                a22 -= q2a * sa2 + q2b * sb2; a23 -= q2a * sa3 + q2b * sb3  # noqa: E702
+                a24 -= q2a * sa4 + q2b * sb4; a25 -= q2a * sa5 + q2b * sb5  # noqa: E702
+                a33 -= q3a * sa3 + q3b * sb3; a34 -= q3a * sa4 + q3b * sb4; a35 -= q3a * sa5 + q3b * sb5  # noqa: E702
+                a44 -= q4a * sa4 + q4b * sb4; a45 -= q4a * sa5 + q4b * sb5  # noqa: E702
+                a55 -= q5a * sa5 + q5b * sb5
+                b0 -= q0a * ta + q0b * tb; b1 -= q1a * ta + q1b * tb; b2 -= q2a * ta + q2b * tb  # noqa: E702
+                b3 -= q3a * ta + q3b * tb; b4 -= q4a * ta + q4b * tb; b5 -= q5a * ta + q5b * tb  # noqa: E702
         if do_matrix:
             Mj = M[j]
             Mj[0, 0] += a00; Mj[0, 1] += a01; Mj[0, 2] += a02  # noqa: E702
@@ -581,7 +628,7 @@ class NormalEquations:
 
 def accumulate(ne: NormalEquations, pts: PointSet, T_world_part: np.ndarray, T_cam_world: np.ndarray,
                K: np.ndarray, stack: np.ndarray, robust_kind: int, robust_c,
-               resid: np.ndarray, do_matrix: bool = True) -> None:
+               resid: np.ndarray, do_matrix: bool = True, photo_prior: float = 0.0) -> None:
     """Add one view's brightness-constancy equations to ``ne`` (fused numba pass).
 
     Args:
@@ -595,11 +642,14 @@ def accumulate(ne: NormalEquations, pts: PointSet, T_world_part: np.ndarray, T_c
         resid: (>= N,) float64 output, the residual of each point (NaN where
             the point left the image).
         do_matrix: False computes residuals and stats only.
+        photo_prior: > 0 makes a brightness gain and offset of each part in this view
+            unknowns of the same least squares (eliminated, never returned), damped by
+            this fraction of their own diagonal; 0 = brightness constancy as in the paper.
     """
     _accumulate_kernel(pts.p_part, pts.ref, pts.weight, pts.part_start, T_world_part,
                        T_cam_world[:3, :3], T_cam_world[:3, 3], float(K[0, 0]), float(K[1, 1]),
                        float(K[0, 2]), float(K[1, 2]), stack, int(robust_kind), _per_part(robust_c, len(pts.part_start) - 1),
-                       bool(do_matrix), ne.M, ne.v, ne.stats, resid)
+                       bool(do_matrix), float(photo_prior), ne.M, ne.v, ne.stats, resid)
 
 
 def _per_part(c, P: int) -> np.ndarray:
@@ -687,14 +737,34 @@ def reference_rows(cols: Columns, pts: PointSet, T_world_part: np.ndarray, T_cam
 def reference_normal_equations(cols: Columns, pts: PointSet, T_world_part: np.ndarray,
                                T_cam_world: np.ndarray, K: np.ndarray, image: np.ndarray,
                                gx: np.ndarray, gy: np.ndarray, robust_kind: int = ROBUST_NONE,
-                               robust_c=1.0):
-    """Numpy reference of one view's normal equations: ((n, n) H, (n,) g, (N,) residuals)."""
+                               robust_c=1.0, photo_prior: float = 0.0):
+    """Numpy reference of one view's normal equations: ((n, n) H, (n,) g, (N,) residuals).
+
+    With ``photo_prior > 0`` the rows get two more columns per part (the gain and
+    offset of that part's brightness in this view), the augmented normal
+    equations are damped on those and the photometric block is eliminated.
+    """
     A, r, valid = reference_rows(cols, pts, T_world_part, T_cam_world, K, image, gx, gy)
-    c = _per_part(robust_c, len(pts.part_start) - 1)[pts.part[valid]]
+    P = len(pts.part_start) - 1
+    part = pts.part[valid]
+    c = _per_part(robust_c, P)[part]
     om = pts.weight[valid] * robust_weights(robust_kind, c, r)
+    if photo_prior > 0:
+        Z = np.zeros((len(r), 2 * P))
+        Z[np.arange(len(r)), 2 * part] = -pts.ref[valid]
+        Z[np.arange(len(r)), 2 * part + 1] = -1.0
+        A = np.concatenate([A, Z], axis=1)
     As = A * np.sqrt(om)[:, None]
     H = As.T @ As          # symmetric rank-k update (BLAS syrk)
     g = A.T @ (om * -r)
+    if photo_prior > 0:
+        n = cols.n
+        Hzz = H[n:, n:] + np.diag(photo_prior * np.diag(H[n:, n:]))
+        keep = np.diag(Hzz) > 0
+        Hxz = H[:n, n:][:, keep]
+        sol = np.linalg.solve(Hzz[np.ix_(keep, keep)], np.concatenate([Hxz.T, g[n:][keep, None]], axis=1))
+        H = H[:n, :n] - Hxz @ sol[:, :n]
+        g = g[:n] - Hxz @ sol[:, n]
     res = np.full(pts.n, np.nan)
     res[valid] = r
     return H, g, res

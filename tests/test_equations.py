@@ -132,8 +132,8 @@ def test_reference_rows_match_kinematics_jacobians(body, rng):
         np.testing.assert_allclose(A[i], row, rtol=1e-9, atol=1e-9 * np.abs(row).max())
 
 
-@pytest.mark.parametrize("robust", ["none", "huber", "tukey"])
-def test_numba_builder_equals_numpy_reference(body, rng, robust):
+@pytest.mark.parametrize("robust,photo", [("none", 0.0), ("huber", 0.0), ("tukey", 0.0), ("huber", 0.1)])
+def test_numba_builder_equals_numpy_reference(body, rng, robust, photo):
     cols = eq.Columns(body)
     T = forward_kinematics(body, random_pose(body, rng))
     img, gx, gy = analytic_stack()
@@ -146,9 +146,9 @@ def test_numba_builder_equals_numpy_reference(body, rng, robust):
         cam = camera_facing(eye=eye)
         pts = random_points(body, T, rng, per_part=300)
         resid = np.zeros(pts.n)
-        eq.accumulate(ne, pts, T, cam.T_cam_world, cam.K, stack, kind, 25.0, resid)
+        eq.accumulate(ne, pts, T, cam.T_cam_world, cam.K, stack, kind, 25.0, resid, photo_prior=photo)
         Hc, gc, rc = eq.reference_normal_equations(cols, pts, T, cam.T_cam_world, cam.K, img, gx, gy,
-                                                   kind, 25.0)
+                                                   kind, 25.0, photo_prior=photo)
         np.testing.assert_array_equal(np.isnan(resid), np.isnan(rc))
         np.testing.assert_allclose(resid[~np.isnan(rc)], rc[~np.isnan(rc)], rtol=1e-9, atol=1e-6)
         H_ref += Hc
