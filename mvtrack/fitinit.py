@@ -118,6 +118,11 @@ COLOUR_MERGE_SIGMAS = 3.0
 COLOUR_OUTLIER_SIGMAS = 4.0
 #: Margin (px) of the box around model and foreground in which residuals are computed.
 ROI_MARGIN = 3
+#: The colour classes are used only if they agree with the model's labels on this
+#: fraction of its pixels; then a class is kept if its recall and precision reach
+#: COLOUR_MIN_QUALITY.
+COLOUR_MIN_ACCURACY = 0.75
+COLOUR_MIN_QUALITY = 0.5
 #: Iterations per stage, by name.
 DEFAULT_ITERATIONS = {"torso": 10, "limbs": 10, "all": 12, "body": 12, "search": 1}
 #: Stages run at each level by default (coarsest level first).
@@ -429,24 +434,70 @@ def classify_colours(view: np.ndarray, fg: np.ndarray, colours: PartColours) -> 
     return np.where(img == 255, -1, img.astype(np.int64))
 
 
+def class_quality(class_images: Sequence[np.ndarray], labels: Sequence[np.ndarray], masks: Sequence[np.ndarray],
+                  colours: PartColours) -> list[tuple[float, float]]:
+    """(recall, precision) of each colour class against the region images of the current pose.
+
+    Recall: of the foreground pixels the model gives to the class's parts, the
+    fraction classified into the class; precision: of the model's pixels
+    classified into the class, the fraction the model gives to its parts.
+    A patterned outfit gives both low values: its colours do not tell the parts apart.
+    """
+    out = []
+    for c, members in enumerate(colours.classes):
+        lut = np.zeros(len(colours.count) + 1, bool)
+        lut[np.asarray(members) + 1] = True
+        tp = fn = fp = 0
+        for cls_img, lab, m in zip(class_images, labels, masks):
+            in_c = lut[lab] & m
+            said = (cls_img == c) & (lab > 0)
+            tp += int(np.count_nonzero(in_c & said))
+            fn += int(np.count_nonzero(in_c & ~said))
+            fp += int(np.count_nonzero(said & ~in_c))
+        out.append((tp / max(tp + fn, 1), tp / max(tp + fp, 1)))
+    return out
+
+
+def classification_accuracy(class_images, labels, masks, colours: PartColours) -> float:
+    """Fraction of the model's foreground pixels whose colour class is the class of their part."""
+    part_class = np.full(len(colours.count) + 1, -2, np.int64)
+    for c, members in enumerate(colours.classes):
+        part_class[np.asarray(members) + 1] = c
+    agree = total = 0
+    for cls_img, lab, m in zip(class_images, labels, masks):
+        sel = (lab > 0) & m
+        agree += int(np.count_nonzero(cls_img[sel] == part_class[lab[sel]]))
+        total += int(np.count_nonzero(sel))
+    return agree / max(total, 1)
+
+
 def _class_masks(cameras, views, masks, labels, n_parts, level, colours: PartColours | None = None):
-    """Per view, the list of :class:`_ClassMask` at ``level`` (empty with fewer than two classes)."""
+    """Per view, the list of :class:`_ClassMask` at ``level`` of the colour classes that are reliable.
+
+    The classes are used only if, over all views, the colour classification
+    agrees with the model's labels on at least :data:`COLOUR_MIN_ACCURACY` of
+    the model's foreground pixels (a patterned outfit fails); then each class
+    whose recall and precision reach :data:`COLOUR_MIN_QUALITY` is kept (a
+    part misplaced at the current pose lowers its own figures, so the bar is low).
+    """
     if colours is None:
         colours = part_colours(views, labels, masks, n_parts)
-    out = []
+    out = [[] for _ in cameras]
     if len(colours.classes) < 2:
-        return [[] for _ in cameras], colours
-    for v, m in zip(views, masks):
-        cls_img = classify_colours(v, m, colours)
-        lst = []
-        for c, members in enumerate(colours.classes):
+        return out, colours, [], 0.0
+    cls_imgs = [classify_colours(v, m, colours) for v, m in zip(views, masks)]
+    quality = class_quality(cls_imgs, labels, masks, colours)
+    acc = classification_accuracy(cls_imgs, labels, masks, colours)
+    kept = [c for c, (rec, prec) in enumerate(quality) if min(rec, prec) >= COLOUR_MIN_QUALITY] \
+        if acc >= COLOUR_MIN_ACCURACY else []
+    for i, cls_img in enumerate(cls_imgs):
+        for c in kept:
             lut = np.zeros(n_parts + 1, bool)
-            lut[np.asarray(members) + 1] = True
+            lut[np.asarray(colours.classes[c]) + 1] = True
             fg = downscale_mask(cls_img == c, level)
             sdf, gx, gy = _smooth_gradients(signed_distance(fg))
-            lst.append(_ClassMask(lut, fg, sdf, gx, gy))
-        out.append(lst)
-    return out, colours
+            out[i].append(_ClassMask(lut, fg, sdf, gx, gy))
+    return out, colours, [(colours.classes[c], quality[c]) for c in range(len(quality))], acc
 
 
 def downscale_mask(mask: np.ndarray, level: int) -> np.ndarray:
@@ -1115,11 +1166,14 @@ def fit_pose(cameras: Sequence[Camera], body: Body, masks: Sequence[np.ndarray],
         lviews = _level_views(cameras, fitter.masks, level, views, options.edge_weight > 0)
         if views is not None and options.colour_weight > 0 and level in options.colour_levels:
             labels_now = render_labels(fitter.body, cameras, fitter.pose)
-            per_view, colours = _class_masks(cameras, views, fitter.masks, labels_now, fitter.P, level)
+            per_view, colours, quality, acc = _class_masks(cameras, views, fitter.masks, labels_now, fitter.P,
+                                                           level)
             for lv, cl in zip(lviews, per_view):
                 lv.classes = cl
-            log.debug("fit-init: level %d colour classes %s", level,
-                      [[body.names[j] for j in c] for c in colours.classes])
+            log.debug("fit-init: level %d colour accuracy %.2f, %d classes used; (recall, precision): %s",
+                      level, acc, len(per_view[0]),
+                      "; ".join(f"{'+'.join(body.names[j] for j in c)} ({q[0]:.2f}, {q[1]:.2f})"
+                                for c, q in quality))
         for stage in stages:
             fitter.run_stage(level, lviews, stage, int(options.iterations.get(stage, DEFAULT_ITERATIONS["all"])),
                              float(scale_px))
