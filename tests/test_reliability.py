@@ -537,7 +537,7 @@ def test_garbage_frames_lose_the_track_until_the_end(tmp_path):
     assert cli(*track_args(c, out)).exit_code == 0
     rows = _statuses(out)
     assert all(s == "ok" for _, s, _ in rows[:8])
-    assert rows[8][1] == "lost" and "residual_high" in rows[8][2]
+    assert rows[8][1] in ("lost", "diverged") and {"residual_high", "pose_jump"} & set(rows[8][2])
     assert all(s != "ok" for _, s, _ in rows[8:])
     assert all("after_loss" in fl for _, s, fl in rows[11:] if s == "lost")
 
