@@ -31,6 +31,8 @@ def _dist(value: str | None):
         raise click.BadParameter(f"expected k1[,k2,p1,p2,k3], got {value!r}", param_hint="--dist")
     if not 1 <= len(d) <= 5:
         raise click.BadParameter(f"expected 1 to 5 coefficients, got {len(d)}", param_hint="--dist")
+    if not all(abs(v) < float("inf") for v in d):
+        raise click.BadParameter(f"expected finite coefficients, got {value!r}", param_hint="--dist")
     return tuple(d + [0.0] * (5 - len(d)))
 
 
@@ -106,6 +108,10 @@ def simulate_cmd(out_dir, motion, bvh_map, n_frames, fps, speed, n_cameras, size
     """
     from ..simulate import Appearance, SimOptions, simulate
 
+    for hint, v in (("--fps", fps), ("--speed", speed), ("--radius", radius), ("--height", height),
+                    ("--fov", fov), ("--noise", noise), ("--blur", blur)):
+        if isinstance(v, float) and v != v:  # NaN passes click's FloatRange
+            raise click.BadParameter("expected a number, got nan", param_hint=hint)
     opts = SimOptions(motion=motion, n_frames=n_frames, fps=fps, speed=speed, bvh_map=bvh_map, body=body_path,
                       rig=rig_path, n_cameras=n_cameras, size=_size(size), radius=radius, height=height, fov=fov,
                       dist=_dist(dist), layout=layout, codec=codec, seed=seed, noise=noise, blur=blur,
