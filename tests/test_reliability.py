@@ -405,6 +405,11 @@ def test_non_finite_numbers_on_the_command_line(cap, tmp_path):
         assert usage_error(cli(*fit, "--heading", "nan")) == \
             "Invalid value for --heading: expected a finite angle in degrees, got nan"
         assert usage_error(cli(*fit, "--edges", "inf")) == "Invalid value for --edges: expected a finite weight, got inf"
+    if "simulate" in main.commands:
+        sim = ["simulate", "--frames", "2", "--size", "32x24", "--calibration", "none", "-o", out]
+        assert usage_error(cli(*sim, "--height", "nan")) == "Invalid value for --height: expected a number, got nan"
+        assert usage_error(cli(*sim, "--dist", "0.1,nan")) == \
+            "Invalid value for --dist: expected finite coefficients, got '0.1,nan'"
     assert not out.exists()
 
 
