@@ -433,6 +433,26 @@ def test_fit_init_bad_inputs(cap, tmp_path):
     assert not out.parent.exists()
 
 
+def test_calibrate_bad_inputs(cap, tmp_path):
+    if "calibrate" not in main.commands:
+        pytest.skip("no calibrate command yet")
+    out = tmp_path / "o" / "rig.yaml"
+    board = "kind: chessboard\ninner_corners: [9, 6]\n"
+    cases = [
+        (3, write(tmp_path, "nan.yaml", board + "square: .nan\n"), cap["videos"],
+         "nan.yaml: square: expected a finite number, got nan"),
+        (3, write(tmp_path, "bad.yaml", "kind: [chess\n"), cap["videos"],
+         "bad.yaml: malformed YAML: line 2, column 1: expected ',' or ']', but got '<stream end>'"),
+        (6, write(tmp_path, "board.yaml", board + "square: 0.04\n"), cap["videos"],
+         f"{cap['videos'][0]}: target (chessboard 9x6 inner corners, 40 mm squares) never found in any camera "
+         f"({N_FRAMES} frames)"),
+    ]
+    for code, target, videos, message in cases:
+        res = cli("calibrate", cap["rig"], *videos, "--target", target, "-o", out)
+        assert error_line(res, code, "calibrate") == message
+    assert not out.parent.exists()
+
+
 def test_every_command_has_help_and_rejects_unknown_options():
     for name in main.commands:
         res = CliRunner().invoke(main, [name, "--help"])
