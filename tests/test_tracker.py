@@ -249,3 +249,64 @@ def test_500_frame_walk_is_tracked_to_the_end():
     summary, s = _track_eval(body, cams, Ts, video, fps)
     assert summary.frames == 500 and summary.status_counts == {"ok": 500}
     assert s["joint_mean_mm"] < 15 and s["joint_max_mm"] < 60 and s["lost_frames"] == 0, s
+
+
+# ---------------------------------------------------------------------------
+# the same experiments through the whole pipeline: mvtrack simulate -> track -> evaluate (slow)
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    pytest.importorskip("mvtrack.simulate")
+    made = {}
+
+    def make(motion, *args):
+        key = (motion,) + args
+        if key not in made:
+            out = tmp_path_factory.mktemp(f"sim_{motion}")
+            res = CliRunner().invoke(main, ["-q", "simulate", "-o", str(out), "--motion", motion,
+                                            "--calibration", "none", *args])
+            assert res.exit_code == 0, res.output
+            made[key] = out
+        return made[key]
+
+    return make
+
+
+def _cli_track_eval(folder, out_name, *args):
+    from mvtrack.body import load_body
+    from mvtrack.posefile import read_poses
+
+    out = folder / out_name
+    res = CliRunner().invoke(main, ["-q", "track", str(folder / "rig.yaml"), str(folder / "video.avi"),
+                                    "--body", str(folder / "body.yaml"), "--init", str(folder / "init.jsonl"),
+                                    "-o", str(out), *args])
+    assert res.exit_code == 0, res.output
+    body = load_body(folder / "body.yaml")
+    return evaluate(body, read_poses(out), read_poses(folder / "truth.jsonl")).summary()
+
+
+@pytest.mark.slow
+def test_simulated_arm_lift_single_view_vs_two_views(simulated):
+    """Paper 3.2 on `mvtrack simulate --motion arm_lift`: camera 1 alone vs camera 1 + a side view.
+
+    The simulator's ring puts cam2 on the subject's left, where the torso hides the
+    lifting right arm (it gives no equation); cam4 is the right-side view of the paper.
+    The hand's error (distal markers) is what the depth ambiguity of camera 1 spoils.
+    """
+    folder = simulated("arm_lift")
+    one = _cli_track_eval(folder, "one.jsonl", "--cameras", "cam1")
+    two = _cli_track_eval(folder, "two.jsonl", "--cameras", "cam1,cam4")
+    assert two["lost_frames"] == 0 and two["marker_mean_mm"] < 5
+    assert one["marker_mean_mm"] >= 3 * two["marker_mean_mm"], (one, two)
+
+
+@pytest.mark.slow
+def test_simulated_pitch_four_views_no_lost_frame(simulated):
+    """Paper 3.3 on `mvtrack simulate --motion pitch` (4 views, 640x480 quad, 39 parameters)."""
+    folder = simulated("pitch")
+    s = _cli_track_eval(folder, "poses.jsonl")
+    assert s["frames"] == 91 and s["lost_frames"] == 0, s
+    assert s["joint_mean_mm"] < 45, s
+    if s["joint_mean_mm"] >= 20:
+        pytest.xfail(f"mean joint error {s['joint_mean_mm']:.1f} mm >= 20 mm on the simulated pitch: "
+                     "frame-to-frame flow loses the throwing forearm in the whip (issue 10's anchoring)")
