@@ -43,7 +43,6 @@ import numpy as np
 from .errors import InputError, OutputError
 from .kinematics import forward_kinematics, pose_from_world
 from .posefile import PoseReader, truncate_to_complete
-from .rotations import make_T, orthonormalize
 
 log = logging.getLogger(__name__)
 
@@ -63,11 +62,15 @@ def as_written(T_world_part: np.ndarray) -> np.ndarray:
     re-orthonormalised by the reader.
     """
     T = np.asarray(T_world_part, float)
-    out = np.empty_like(T)
+    R = np.round(T[:, :3, :3], FILE_DECIMALS)   # a float prints and parses back to itself
+    # rotations.orthonormalize, with the SVDs batched (same LAPACK routine per matrix)
+    U, _, Vt = np.linalg.svd(R)
+    sign = np.sign(np.linalg.det(U @ Vt))
+    out = np.zeros_like(T)
     for j in range(len(T)):
-        R = np.array(np.round(T[j, :3, :3], FILE_DECIMALS).tolist())
-        t = np.array(np.round(T[j, :3, 3], FILE_DECIMALS).tolist())
-        out[j] = make_T(orthonormalize(R), t)
+        out[j, :3, :3] = U[j] @ np.diag([1.0, 1.0, sign[j]]) @ Vt[j]
+    out[:, :3, 3] = np.round(T[:, :3, 3], FILE_DECIMALS)
+    out[:, 3, 3] = 1.0
     return out
 
 
