@@ -256,9 +256,11 @@ class ViewImages:
     def __init__(self, camera: Camera, levels: int):
         self.cameras = [level_camera(camera, lev) for lev in range(levels)]
         self.stacks = [np.zeros((c.height, c.width, 3), np.float32) for c in self.cameras]
+        self.std = 0.0
 
     def fill(self, grey: np.ndarray) -> None:
         img = grey
+        self.std = float(np.asarray(grey)[::4, ::4].std())  # blank-view check (Tracker.check_views)
         for lev, st in enumerate(self.stacks):
             if lev > 0:
                 img = half(img)
@@ -340,10 +342,10 @@ class Tracker:
         the whole frame).
         """
         ref, nxt = self.ref_images, self.next_images
-        skip = {vi: "blank" for vi in range(len(ref))
-                if ref[vi].stacks[0][::4, ::4, 0].std() < BLANK_STD
-                or nxt[vi].stacks[0][::4, ::4, 0].std() < BLANK_STD}
+        skip = {vi: "blank" for vi in range(len(ref)) if ref[vi].std < BLANK_STD or nxt[vi].std < BLANK_STD}
+        # a sparse comparison settles the usual case (the views differ) cheaply
         same = [vi for vi in range(len(ref)) if vi not in skip
+                and np.array_equal(ref[vi].stacks[0][::7, ::7, 0], nxt[vi].stacks[0][::7, ::7, 0])
                 and np.array_equal(ref[vi].stacks[0][:, :, 0], nxt[vi].stacks[0][:, :, 0])]
         flags = set()
         if same and len(same) == len(ref) - len(skip):
@@ -414,20 +416,26 @@ class Tracker:
             sigma = MAD_TO_SIGMA * float(np.median(r)) if r.size else MIN_SIGMA
             return self.robust_k * max(sigma, MIN_SIGMA)
         P = len(self.body.parts)
-        chunks: list[list[np.ndarray]] = [[] for _ in range(P)]
+        vals, parts = [], []
         for vi, lev, n in n_views_pts:
-            ps = self._level_starts[vi][lev]
-            res = self.resid[vi][lev]
-            for j in range(P):
-                if ps[j + 1] > ps[j]:
-                    chunks[j].append(res[ps[j]:ps[j + 1]])
+            vals.append(np.abs(self.resid[vi][lev][:n:SCALE_SUBSAMPLE]))
+            parts.append(self._level_parts[vi][lev][::SCALE_SUBSAMPLE])
         out = np.full(P, self.robust_k * MIN_SIGMA)
-        for j in range(P):
-            if chunks[j]:
-                r = np.concatenate(chunks[j])
-                r = np.abs(r[np.isfinite(r)])
-                if r.size:
-                    out[j] = self.robust_k * max(MAD_TO_SIGMA * float(np.median(r)), MIN_SIGMA)
+        if not vals:
+            return out
+        a = np.concatenate(vals)
+        p = np.concatenate(parts)
+        ok = np.isfinite(a)
+        a, p = a[ok], p[ok]
+        if not a.size:
+            return out
+        # one sort gives every part's median: key = part * 1e4 + |r| (|r| < 1e4 grey levels)
+        key = np.sort(p * 1e4 + np.minimum(a, 9999.0))
+        counts = np.bincount(p, minlength=P)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        has = counts > 0
+        med = key[(starts + counts // 2)[has]] - np.flatnonzero(has) * 1e4
+        out[has] = self.robust_k * np.maximum(MAD_TO_SIGMA * med, MIN_SIGMA)
         return out
 
     def _pass(self, pts_level, lev: int, T: np.ndarray, robust_c: float, do_matrix: bool) -> None:
@@ -452,7 +460,7 @@ class Tracker:
                     pts = pts.take(self.options.max_points, self.rng)
                 per.append(pts)
             out.append(per)
-        self._level_starts = [[p.part_start.copy() for p in per] for per in out]
+        self._level_parts = [[p.part for p in per] for per in out]
         return out
 
     def solve_frame(self, pose_ref: Pose, renders, delta_pred: np.ndarray | None = None,

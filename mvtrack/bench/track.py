@@ -15,7 +15,9 @@ project's own renderer and back-projected). Tables:
 * the whole ``mvtrack track`` process on a quad video (start-up included).
 
 Numbers on a shared machine move with its load: the tables give the best of a
-few runs.
+few runs, and the frame rates also by CPU time (user + system of the process,
+all threads), which the load of other processes does not inflate; the load
+average at the start is printed with the tables.
 """
 
 from __future__ import annotations
@@ -152,23 +154,32 @@ def bench_builder(body, cams, Ts, renderer):
 
 
 def bench_inprocess(body, cams, Ts, views, options):
+    """(best summary, its CPU seconds)."""
     from ..rig import Layout, Rig
     from ..tracker import track
 
     rig = Rig(30.0, Layout("separate"), tuple(cams))
     best = None
     for _ in range(REPEATS):
+        c = time.process_time()
         s = track(rig, body, views, Ts[0], options)
-        if best is None or s.fps > best.fps:
-            best = s
+        cpu = time.process_time() - c
+        if best is None or s.fps > best[0].fps:
+            best = (s, cpu)
     return best
 
 
-def _run_process(args, timeout=PROCESS_TIMEOUT_S) -> float:
+def _run_process(args, timeout=PROCESS_TIMEOUT_S) -> tuple[float, float]:
+    """(wall s, CPU s of the child: user + system)."""
+    import resource
+
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     subprocess.run([sys.executable, "-m", "mvtrack", "-q", "track", *args], check=True, timeout=timeout,
                    stdout=subprocess.DEVNULL)
-    return time.perf_counter() - t
+    wall = time.perf_counter() - t
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 
 
 def run(report) -> None:
@@ -204,38 +215,42 @@ def run(report) -> None:
         rend = Renderer(body, cams, backend="numba")
         views = [v[:n] for v in views4[:FRAMES_INPROCESS]]
         for name, opt in configs:
-            s = bench_inprocess(body, cams, Ts, views, opt)
+            s, cpu = bench_inprocess(body, cams, Ts, views, opt)
             mt = s.mean_timings
             total = sum(mt.get(k, 0.0) for k in ("render", "gradients", "build", "solve", "io"))
-            rows.append([n, name, s.fps, mt.get("render", 0), mt.get("gradients", 0), mt.get("build", 0),
-                         mt.get("solve", 0), mt.get("io", 0), mt.get("decode", 0), total])
+            rows.append([n, name, s.fps, s.frames / max(cpu, 1e-9), mt.get("render", 0), mt.get("gradients", 0),
+                         mt.get("build", 0), mt.get("solve", 0), mt.get("io", 0), mt.get("decode", 0), total])
         del rend
     report(f"track: frames/s in process and time per frame (ms), {SIZE[0]}x{SIZE[1]} views, "
-           f"{FRAMES_INPROCESS} frames, 39 parameters",
-           ["cameras", "settings", "frames/s", "render", "gradients", "build", "solve", "io",
-            "grey+undistort (reader thread)", "sum"], rows)
+           f"{FRAMES_INPROCESS} frames, 39 parameters (load average {os.getloadavg()[0]:.1f} on "
+           f"{os.cpu_count()} CPUs)",
+           ["cameras", "settings", "frames/s (wall)", "frames/s (CPU time)", "render", "gradients", "build",
+            "solve", "io", "grey+undistort (reader thread)", "sum"], rows)
 
     # --- whole process on a quad video ----------------------------------------------------
     rows = []
     with tempfile.TemporaryDirectory(prefix="mvtrack-bench-") as tmp:
         rig = Rig(30.0, Layout("quad", tuple(c.name for c in cams4)), tuple(cams4))
         write_rig(rig, os.path.join(tmp, "rig.yaml"))
-        sink = VideoSink(rig, os.path.join(tmp, "video.avi"))
-        for v in views4:
-            sink.write([np.repeat(x[:, :, None], 3, axis=2) for x in v])
-        sink.close()
         write_poses([PoseFrame.from_T(0, 0.0, "ok", body, Ts[0])], os.path.join(tmp, "init.jsonl"))
-        base = [os.path.join(tmp, "rig.yaml"), os.path.join(tmp, "video.avi"), "--body", default_body_path(),
-                "--init", os.path.join(tmp, "init.jsonl")]
-        startup = min(_run_process(base + ["--frames", "1", "-o", os.path.join(tmp, "p.jsonl")])
-                      for _ in range(REPEATS))
-        for name, extra in (("1 iteration, 3 levels", ["--iterations", "1"]), ("defaults", [])):
-            out = os.path.join(tmp, "poses.jsonl")
-            wall = min(_run_process(base + extra + ["-o", out]) for _ in range(REPEATS))
-            s = evaluate(body, list(PoseReader(out)), truth).summary()
-            rows.append([name, FRAMES_PROCESS, wall, FRAMES_PROCESS / wall, startup,
-                         (FRAMES_PROCESS - 1) / max(wall - startup, 1e-9), s["joint_mean_mm"],
-                         s["marker_mean_mm"]])
-    report(f"track: the whole `mvtrack track` process, 4 views of {SIZE[0]}x{SIZE[1]} (quad FFV1 video)",
-           ["settings", "frames", "wall (s)", "frames/s (start-up included)", "start-up (s)",
-            "frames/s after start-up", "joint error mean (mm)", "distal marker error mean (mm)"], rows)
+        load = os.getloadavg()[0]
+        for codec in ("ffv1", "mjpg"):
+            video = os.path.join(tmp, f"video_{codec}.avi")
+            sink = VideoSink(rig, video, codec=codec)
+            for v in views4:
+                sink.write([np.repeat(x[:, :, None], 3, axis=2) for x in v])
+            sink.close()
+            base = [os.path.join(tmp, "rig.yaml"), video, "--body", default_body_path(),
+                    "--init", os.path.join(tmp, "init.jsonl")]
+            startup = min(_run_process(base + ["--frames", "1", "-o", os.path.join(tmp, "p.jsonl")])
+                          for _ in range(REPEATS))
+            for name, extra in (("1 iteration, 3 levels", ["--iterations", "1"]), ("defaults", [])):
+                out = os.path.join(tmp, "poses.jsonl")
+                wall, cpu = min(_run_process(base + extra + ["-o", out]) for _ in range(REPEATS))
+                s = evaluate(body, list(PoseReader(out)), truth).summary()
+                rows.append([codec, name, FRAMES_PROCESS, wall, FRAMES_PROCESS / wall, FRAMES_PROCESS / cpu,
+                             startup[0], s["joint_mean_mm"], s["marker_mean_mm"]])
+    report(f"track: the whole `mvtrack track` process (start-up included), 4 views of {SIZE[0]}x{SIZE[1]} "
+           f"in a 640x480 quad video (load average {load:.1f} on {os.cpu_count()} CPUs)",
+           ["codec", "settings", "frames", "wall (s)", "frames/s (wall)", "frames/s (CPU time, all threads)",
+            "start-up (s)", "joint error mean (mm)", "distal marker error mean (mm)"], rows)
