@@ -431,6 +431,7 @@ def classify_colours(view: np.ndarray, fg: np.ndarray, colours: PartColours) -> 
     cls[d2[np.arange(len(best)), best] > 3.0 * COLOUR_OUTLIER_SIGMAS**2] = -1
     img[fg] = np.where(cls < 0, 255, cls).astype(np.uint8)
     img = cv2.medianBlur(img, 3)
+    img[~fg] = 255
     return np.where(img == 255, -1, img.astype(np.int64))
 
 
@@ -1237,6 +1238,8 @@ def overlay_image(view: np.ndarray, labels: np.ndarray, foreground: np.ndarray |
 
 #: Headings (deg) tried by :func:`search_heading` when the user gives none.
 HEADING_CANDIDATES = tuple(range(0, 360, 45))
+#: Headings fitted again at half size after the quick coarse fit.
+HEADING_FINALISTS = 3
 #: Pyramid level and iterations of the quick fit that scores one heading.
 HEADING_LEVEL = 2
 HEADING_ITERATIONS = 6
@@ -1274,26 +1277,42 @@ def locate_on_floor(cameras: Sequence[Camera], masks: Sequence[np.ndarray]) -> t
 
 
 def search_heading(cameras: Sequence[Camera], body: Body, masks: Sequence[np.ndarray],
-                   pose_for_heading, headings: Sequence[float] = HEADING_CANDIDATES) -> tuple[float, Pose]:
-    """Try each heading with a quick coarse fit of the trunk; return the best (deg, fitted pose).
+                   pose_for_heading, headings: Sequence[float] = HEADING_CANDIDATES,
+                   views: Sequence[np.ndarray] | None = None) -> tuple[float, Pose]:
+    """Try each heading with a quick coarse fit; return the best start (deg) and its fitted pose.
 
-    ``pose_for_heading(deg) -> Pose`` builds the guess for one heading. The
-    score is the silhouette XOR at the coarse level after the quick fit.
-    Front and back of a body look alike in silhouettes; the feet and the
-    limbs' bends decide, so check the overlays.
+    ``pose_for_heading(deg) -> Pose`` builds the guess for one heading. Every
+    heading gets a quick fit at the coarsest level, scored by the silhouette
+    XOR; the best :data:`HEADING_FINALISTS` are fitted again at half size and
+    scored there (XOR plus the joint prior). Front and back of a body look
+    alike in silhouettes (the feet and the bends of knees and elbows decide), so
+    a searched heading may come out turned by half a turn: check the overlays
+    or give the heading.
     """
-    opts = FitOptions(levels=(HEADING_LEVEL,), schedule=(("torso", "all"),),
-                      iterations={"torso": HEADING_ITERATIONS, "all": HEADING_ITERATIONS},
-                      robust_scale_px=3.0, group_weights=False)
-    lcams = [level_camera(c, HEADING_LEVEL) for c in cameras]
-    fgs = [downscale_mask(m, HEADING_LEVEL) for m in masks]
-    rend = _make_renderer(body, lcams)
-    best = None
+    quick = FitOptions(levels=(HEADING_LEVEL,), schedule=(("torso", "all"),),
+                       iterations={"torso": HEADING_ITERATIONS, "all": HEADING_ITERATIONS},
+                       robust_scale_px=3.0, group_weights=False)
+    deeper = FitOptions(levels=(HEADING_LEVEL, HEADING_LEVEL - 1), schedule=(("all",), ("search", "all")),
+                        iterations={"all": HEADING_ITERATIONS, "search": 1})
+
+    def xor(pose, level):
+        lcams = [level_camera(c, level) for c in cameras]
+        rend = _make_renderer(body, lcams)
+        T = forward_kinematics(body, pose)
+        return sum(int(np.count_nonzero((rend.render(T, i)[0] > 0) ^ downscale_mask(m, level)))
+                   for i, m in enumerate(masks))
+
+    first = []
     for h in headings:
-        res = fit_pose(cameras, body, masks, pose_for_heading(float(h)), opts)
-        T = forward_kinematics(body, res.pose)
-        score = sum(int(np.count_nonzero((rend.render(T, i)[0] > 0) ^ fg)) for i, fg in enumerate(fgs))
-        log.debug("fit-init: heading %5.1f deg: xor %d px", h, score)
+        res = fit_pose(cameras, body, masks, pose_for_heading(float(h)), quick)
+        first.append((xor(res.pose, HEADING_LEVEL), float(h), res.pose))
+        log.debug("fit-init: heading %5.1f deg: xor %d px at level %d", h, first[-1][0], HEADING_LEVEL)
+    first.sort(key=lambda x: x[0])
+    best = None
+    for _, h, pose in first[:HEADING_FINALISTS]:
+        res = fit_pose(cameras, body, masks, pose, deeper, views=views)
+        score = xor(res.pose, HEADING_LEVEL - 1) + joint_prior(body, res.pose)[0]
+        log.debug("fit-init: heading %5.1f deg: score %.1f at level %d", h, score, HEADING_LEVEL - 1)
         if best is None or score < best[0]:
-            best = (score, float(h), res.pose)
+            best = (score, h, res.pose)
     return best[1], best[2]

@@ -171,13 +171,15 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
     import cv2
 
     from ..body import load_body, write_body
+    from ..errors import OutputError
     from ..fitinit import FitOptions, fit_pose, locate_on_floor, overlay_image, search_heading
-    from ..guess import GuessSpec, is_pose_file, load_guess, parse_at
+    from ..guess import (GuessSpec, check_spec_for_body, is_pose_file, load_guess, load_spec, parse_at,
+                         pose_from_spec)
     from ..imageops import Undistorter
+    from ..motions import root_heading
     from ..posefile import PoseFrame, write_poses
     from ..rig import load_rig
-    from ..silhouette import foreground_masks
-    from ..errors import OutputError
+    from ..silhouette import Background, foreground_masks
 
     if heading is not None and not np.isfinite(heading):
         raise click.BadParameter(f"expected a finite angle in degrees, got {heading}", param_hint="--heading")
@@ -186,34 +188,41 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
     rig = load_rig(rig_path)
     body = load_body(body_path)
     at_xy = parse_at(at) if at is not None else None
+    # the guess is read and checked before any video is decoded
+    overrides = {"at": at_xy, "heading_deg": heading, "preset": preset}
+    spec, init, search = None, None, False
+    if guess_path is not None and is_pose_file(guess_path):
+        init = load_guess(body, guess_path, frame, overrides)
+    else:
+        spec = load_spec(guess_path) if guess_path is not None else GuessSpec(at=None)
+        if guess_path is not None:
+            check_spec_for_body(spec, body, os.path.basename(guess_path))
+        given = _spec_keys(guess_path) if guess_path is not None else set()
+        spec = spec.replace(**{k: v for k, v in overrides.items() if v is not None})
+        if at_xy is None and "at" not in given:
+            spec = spec.replace(at=None)
+        search = heading is None and "heading" not in given
+        pose_from_spec(body, spec)
     paths = list(videos)
     views_raw = _read_frame(rig, paths, frame)
     bgs = _backgrounds(rig, paths, background)
     und = [Undistorter(c) for c in rig.cameras]
     views = [u(v) for u, v in zip(und, views_raw)]
-    from ..silhouette import Background
-
     bgs = [Background(u(b.mean), None if b.sigma is None else u(b.sigma)) for u, b in zip(und, bgs)]
     cams = [u.camera for u in und]
     masks = foreground_masks(views, bgs)
 
-    overrides = {"at": at_xy, "heading_deg": heading, "preset": preset}
-    pose_file = guess_path is not None and is_pose_file(guess_path)
-    init = None
-    if not pose_file:
-        spec_over = dict(overrides)
-        if at_xy is None and (guess_path is None or not _spec_has(guess_path, "at")):
-            spec_over["at"] = locate_on_floor(cams, masks)
-            log.info("placed on the floor at x=%.2f y=%.2f m from the silhouettes", *spec_over["at"])
-        if heading is None and (guess_path is None or not _spec_has(guess_path, "heading")):
-            def pose_for(h):
-                return load_guess(body, guess_path, frame, {**spec_over, "heading_deg": h})
-            best, _ = search_heading(cams, body, masks, pose_for)
-            spec_over["heading_deg"] = best
-            log.info("heading searched: %.0f deg (give --heading to fix it)", best)
-        init = load_guess(body, guess_path, frame, spec_over)
-    else:
-        init = load_guess(body, guess_path, frame, overrides)
+    if spec is not None:
+        if spec.at is None:
+            spec = spec.replace(at=locate_on_floor(cams, masks))
+            log.info("placed on the floor at x=%.2f y=%.2f m from the silhouettes", *spec.at)
+        if search:
+            start, init = search_heading(cams, body, masks,
+                                         lambda h: pose_from_spec(body, spec.replace(heading_deg=h)), views=views)
+            log.info("heading searched: %.0f deg after a coarse fit from %.0f deg (give --heading to fix it)",
+                     np.degrees(root_heading(body, init)), start)
+        else:
+            init = pose_from_spec(body, spec)
 
     opts = FitOptions(fit_body=fit_body_path is not None, edge_weight=edges,
                       colour_weight=FitOptions().colour_weight if colours else 0.0)
@@ -252,9 +261,9 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
         _print_table([c.name for c in cams], res.iou_before, res.iou_after, stream=out)
 
 
-def _spec_has(path: str, key: str) -> bool:
-    """Whether the YAML description at ``path`` sets ``key`` (it is validated later)."""
+def _spec_keys(path: str) -> set:
+    """The keys a (validated) YAML description sets."""
     from ..schema import load_yaml
 
     node = load_yaml(path)
-    return isinstance(node.value, dict) and key in node.value
+    return set(node.value) if isinstance(node.value, dict) else set()
