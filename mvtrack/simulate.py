@@ -52,11 +52,12 @@ log = logging.getLogger(__name__)
 
 #: Where ring cameras look (world, m): the middle of a standing body.
 LOOK_AT = (0.0, 0.0, 1.0)
-#: Defaults of the camera ring and views.
+#: Defaults of the camera ring and views; cameras above head height looking
+#: down a little (a board on the floor is then detectable in 320x240 views).
 DEFAULT_SIZE = (320, 240)
 DEFAULT_FOV_DEG = 56.0
 DEFAULT_RADIUS = 4.0
-DEFAULT_HEIGHT = 1.5
+DEFAULT_HEIGHT = 2.2
 #: Sensor noise (grey levels, standard deviation) by default.
 DEFAULT_NOISE = 2.0
 #: Fraction of the frame interval the shutter is open (motion blur).
@@ -66,8 +67,8 @@ SHUTTER = 0.5
 PLAIN_BACKGROUND = (0.0, 1.0, 0.0)
 #: Calibration boards: a chessboard (inner corners, square m) and a ChArUco
 #: board (squares, square, marker m, dictionary), sized for 320x240 views at 4 m.
-CHESSBOARD = ((9, 6), 0.08)
-CHARUCO = ((7, 5), 0.11, 0.08, "DICT_5X5_100")
+CHESSBOARD = ((9, 6), 0.12)
+CHARUCO = ((7, 5), 0.15, 0.105, "DICT_4X4_50")
 CALIBRATIONS = ("chessboard", "charuco", "none")
 DEFAULT_CALIB_FRAMES = 40
 #: Newton iterations and step tolerance (normalised units) of undistortion.
@@ -75,6 +76,10 @@ UNDISTORT_ITERS = 30
 UNDISTORT_TOL = 1e-12
 #: Margin (pixels) kept around the undistorted extent of a distorted view.
 DISTORT_PAD = 2
+#: Where the calibration board lies on the floor in the calibration
+#: recording's first frame: its centre this far (m) from the volume centre
+#: towards cam2 (its long side across cam2's view, inside its field of view).
+FLOOR_BOARD_OFFSET = 0.5
 #: Rounding of the rough guess written to guess.yaml: position (m), heading (deg).
 GUESS_STEP_M = 0.1
 GUESS_STEP_DEG = 15.0
@@ -86,12 +91,14 @@ GUESS_STEP_DEG = 15.0
 
 def ring_rig(n: int = 4, radius: float = DEFAULT_RADIUS, height: float = DEFAULT_HEIGHT,
              size: tuple[int, int] = DEFAULT_SIZE, fov_deg: float = DEFAULT_FOV_DEG, fps: float = 30.0,
-             layout: str | None = None, dist: Sequence[float] | None = None, target=LOOK_AT) -> Rig:
+             layout: str | None = None, dist: Sequence[float] | None = None, target=LOOK_AT,
+             centre=(0.0, 0.0)) -> Rig:
     """A ring of ``n`` cameras around the volume, ``cam1`` on +x, anticlockwise.
 
-    Each looks at ``target`` from ``radius`` metres (horizontal distance) at
-    ``height``; ``fov_deg`` is the horizontal field of view. ``layout``
-    ``quad`` (needs n = 4; the default then) or ``separate``.
+    Each looks at ``target`` (relative to the floor point ``centre``) from
+    ``radius`` metres (horizontal distance) at ``height``; ``fov_deg`` is the
+    horizontal field of view. ``layout`` ``quad`` (needs n = 4; the default
+    then) or ``separate``.
     """
     if n < 1:
         raise InputError(f"cameras: expected at least 1, got {n}")
@@ -105,11 +112,12 @@ def ring_rig(n: int = 4, radius: float = DEFAULT_RADIUS, height: float = DEFAULT
     f = (w / 2.0) / np.tan(np.radians(fov_deg) / 2.0)
     K = np.array([[f, 0.0, (w - 1) / 2.0], [0.0, f, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
     cams = []
+    c = np.array([centre[0], centre[1], 0.0])
     for i in range(n):
         a = 2 * np.pi * i / n
-        eye = np.array([radius * np.cos(a), radius * np.sin(a), height])
+        eye = c + np.array([radius * np.cos(a), radius * np.sin(a), height])
         cams.append(Camera(f"cam{i + 1}", (w, h), K, np.zeros(5) if dist is None else np.asarray(dist, float),
-                           look_at(eye, target), eye))
+                           look_at(eye, c + np.asarray(target, float)), eye))
     tiles = tuple(c.name for c in cams) if layout == "quad" else ()
     return Rig(float(fps), Layout(layout, tiles), tuple(cams))
 
@@ -365,6 +373,7 @@ class SimOptions:
     appearance: Appearance = field(default_factory=Appearance)
     calibration: str = "chessboard"
     calib_frames: int = DEFAULT_CALIB_FRAMES
+    floor_board: bool = True          # calibration frame 0: the board on the floor = the world origin
     save_labels: bool = False
     backend: str = "auto"
 
@@ -430,6 +439,7 @@ def simulate(out_dir: str | os.PathLike, opts: SimOptions,
     rng_motion, rng_look, rng_noise, rng_calib = (np.random.default_rng(s) for s in ss.spawn(4))
     body = load_body(opts.body) if opts.body else load_default_body()
     specs = opts.motion.split("+")
+    centre = np.zeros(2)  # the volume centre on the floor (world)
     if opts.rig:
         rig = load_rig(opts.rig)
         if opts.fps is not None:
@@ -444,8 +454,10 @@ def simulate(out_dir: str | os.PathLike, opts: SimOptions,
         if fps is None:
             first = specs[0]
             fps = 30.0 if first.lower().endswith(".bvh") else M.builtin(first).fps
+        if opts.calibration != "none" and opts.floor_board:
+            centre = -_floor_board_origin(make_target(opts.calibration), opts.n_cameras)
         rig = ring_rig(opts.n_cameras, opts.radius, opts.height, tuple(opts.size), opts.fov, fps,
-                       opts.layout, opts.dist)
+                       opts.layout, opts.dist, centre=centre)
     fps = rig.fps
     n_frames = opts.n_frames
     if n_frames is None:
@@ -456,7 +468,9 @@ def simulate(out_dir: str | os.PathLike, opts: SimOptions,
     if n_frames < 1:
         raise InputError(f"frames: expected at least 1, got {n_frames}")
     poses = make_motion(opts.motion, body, n_frames, fps, rng_motion, opts.speed, opts.bvh_map,
-                        target=rig.cameras[0].t_world_cam)
+                        target=rig.cameras[0].t_world_cam - np.r_[centre, 0.0])
+    if np.any(centre != 0):
+        poses = M.yaw_poses(body, poses, 0.0, (0.0, 0.0), centre)
     out_body = M.arm_lift_body(body) if opts.motion == "arm_lift" else body
 
     files = []
@@ -516,6 +530,20 @@ def _write_png(path: str, img: np.ndarray) -> None:
         raise OutputError(f"{path}: cannot write the image")
 
 
+def _floor_board_origin(target, n_cameras: int) -> np.ndarray:
+    """(2,) first inner corner of the floor board relative to the volume centre.
+
+    The board lies as :func:`mvtrack.calibsim.floor_board_pose` puts it (x
+    along world +x, y along world -y), centred :data:`FLOOR_BOARD_OFFSET`
+    towards cam2 (towards cam1 for a single camera).
+    """
+    x0, y0, x1, y1 = target.squares_extent()
+    mid = np.array([(x0 + x1) / 2, -(y0 + y1) / 2])  # board centre in world, corner at 0
+    a = 2 * np.pi / n_cameras if n_cameras > 1 else 0.0
+    want = FLOOR_BOARD_OFFSET * np.array([np.cos(a), np.sin(a)])
+    return want - mid
+
+
 def make_target(kind: str):
     """The calibration board of ``kind`` (chessboard | charuco), sized for the default rig."""
     from .targets import CharucoTarget, ChessboardTarget
@@ -540,9 +568,14 @@ def _write_calibration(out_dir: str, rig: Rig, opts: SimOptions, rng: np.random.
     paths = _video_paths(out_dir, rig, "calib")
     files.extend(paths)
     n = 0
+    poses = None
+    if opts.floor_board:
+        poses = np.concatenate([calibsim.floor_board_pose(target)[None],
+                                calibsim.board_poses(rig, target, opts.calib_frames - 1, rng)]) \
+            if opts.calib_frames > 1 else calibsim.floor_board_pose(target)[None]
     with VideoSink(rig, paths, codec=opts.codec) as sink:
-        for views in calibsim.synthesize_calibration(rig, target, opts.calib_frames, rng,
-                                                     noise=max(opts.noise, 0.0), floor_first=True):
+        for views in calibsim.synthesize_calibration(rig, target, opts.calib_frames, rng, poses=poses,
+                                                     noise=max(opts.noise, 0.0)):
             sink.write(views)
             n += 1
             if progress:

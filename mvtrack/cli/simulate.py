@@ -63,8 +63,9 @@ def _human(n: int) -> str:
 @click.option("--size", default="320x240", show_default=True, help="Size of one view, WIDTHxHEIGHT.")
 @click.option("--radius", type=click.FloatRange(min=0.5, max=100.0), default=4.0, show_default=True,
               help="Ring radius (m).")
-@click.option("--height", type=click.FloatRange(min=0.1, max=20.0), default=1.5, show_default=True,
-              help="Camera height (m).")
+@click.option("--height", type=click.FloatRange(min=0.1, max=20.0), default=2.2, show_default=True,
+              help="Camera height (m): above head height, as capture rigs mount them, so that a "
+                   "board on the floor is seen well enough for calibrate --floor.")
 @click.option("--fov", type=click.FloatRange(min=5.0, max=160.0), default=56.0, show_default=True,
               help="Horizontal field of view (deg).")
 @click.option("--dist", "dist", help="Lens distortion k1[,k2,p1,p2,k3] of the ring cameras.")
