@@ -1,6 +1,6 @@
 """Bench section: tracking speed (frames/s, time split), the equation builder, whole-process rate.
 
-The default 12-part body (39 parameters) in a smooth whole-body motion, seen
+The default 12-part body (39 parameters) walking (the built-in walk), seen
 by 1, 2 or 4 cameras of 320x240 at 3.5 m, textured procedurally (a texture
 fixed on each part, a static textured background; rendered through the
 project's own renderer and back-projected). Tables:
@@ -66,21 +66,12 @@ def bench_cameras(n: int, size=SIZE):
 
 
 def motion(body, n_frames: int, seed: int = 0):
-    """Smooth whole-body motion: every dof a slow sinusoid (list of (P, 4, 4))."""
-    from ..kinematics import apply_increment, forward_kinematics, rest_pose
+    """The built-in walk (:mod:`mvtrack.motions`) at 30 frames/s: list of (P, 4, 4)."""
+    from ..kinematics import forward_kinematics
+    from ..motions import MOTIONS
 
-    rng = np.random.default_rng(seed)
-    n = body.layout.n
-    amp = rng.uniform(0.1, 0.35, n)
-    f = rng.uniform(0.01, 0.03, n) * 1.5
-    ph = rng.uniform(0, 2 * np.pi, n)
-    out = []
-    for t in range(n_frames):
-        d = amp * np.sin(2 * np.pi * f * t + ph)
-        d[:3] = [0.2 * np.sin(0.03 * t), 0.1 * np.sin(0.02 * t), 0.0]
-        d[3:6] *= 0.3
-        out.append(forward_kinematics(body, apply_increment(body, rest_pose(body), d)))
-    return out
+    poses = MOTIONS["walk"].fn(body, n_frames, 30.0, np.random.default_rng(seed))[:n_frames]
+    return [forward_kinematics(body, p) for p in poses]
 
 
 def textured_views(renderer, cameras, T):
