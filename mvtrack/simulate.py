@@ -12,9 +12,17 @@ would give mvtrack, plus the truth:
 ``init.jsonl``                    the true first-frame pose
 ``guess.yaml``                    a rough first-frame guess (position, heading)
 ``calib.avi`` + ``target.yaml``   a board moved through the volume (optional)
+``background.avi``                the empty room (``background_<cam>.avi``; optional)
 ``labels/<cam>/<frame>.png``      region images of the truth (optional)
 ``simulation.yaml``               the settings, to reproduce the folder
 ================================  =============================================
+
+The world (ring cameras): as a lab defines it, by the calibration board
+lying on the floor (its first inner corner the origin, z up); the volume
+centre, about which cameras and subject are placed, lies 0.3-0.8 m from it so
+that a camera sees the board. The calibration recording's first frame shows
+the board there, so ``mvtrack calibrate --floor --reference-frame 0`` gives
+back this world. Cameras from ``--rig`` keep their own world.
 
 How a view is made: the region renderer gives part labels and depth at every
 pixel of a pinhole view; each foreground pixel is back-projected with its
@@ -71,6 +79,8 @@ CHESSBOARD = ((9, 6), 0.12)
 CHARUCO = ((7, 5), 0.15, 0.105, "DICT_4X4_50")
 CALIBRATIONS = ("chessboard", "charuco", "none")
 DEFAULT_CALIB_FRAMES = 40
+#: Frames of the empty room (a background clip for background subtraction).
+DEFAULT_BACKGROUND_FRAMES = 10
 #: Newton iterations and step tolerance (normalised units) of undistortion.
 UNDISTORT_ITERS = 30
 UNDISTORT_TOL = 1e-12
@@ -248,6 +258,16 @@ class Scene:
                 img[v[m], u[m]] = col
         return img, labels
 
+    def empty_view(self, i: int) -> np.ndarray:
+        """View ``i`` of the room without the subject: (H, W, 3) float BGR in [0, 1]."""
+        import cv2
+
+        img = self.backgrounds[i]
+        if self.maps[i] is not None:
+            mx, my = self.maps[i]
+            img = cv2.remap(img.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return img
+
     def view(self, i: int, T_list: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """View ``i`` averaged over the sub-frame poses ``T_list`` (motion blur), as the
         real (distorted) camera sees it: (H, W, 3) float BGR in [0, 1], labels of the
@@ -373,8 +393,9 @@ class SimOptions:
     appearance: Appearance = field(default_factory=Appearance)
     calibration: str = "chessboard"
     calib_frames: int = DEFAULT_CALIB_FRAMES
-    floor_board: bool = True          # calibration frame 0: the board on the floor = the world origin
+    floor_board: bool = True          # the world origin where the board lies on the floor (ring rigs)
     save_labels: bool = False
+    background_frames: int = DEFAULT_BACKGROUND_FRAMES
     backend: str = "auto"
 
 
@@ -454,8 +475,9 @@ def simulate(out_dir: str | os.PathLike, opts: SimOptions,
         if fps is None:
             first = specs[0]
             fps = 30.0 if first.lower().endswith(".bvh") else M.builtin(first).fps
-        if opts.calibration != "none" and opts.floor_board:
-            centre = -_floor_board_origin(make_target(opts.calibration), opts.n_cameras)
+        if opts.floor_board:  # the world is where the board lies (with or without its recording)
+            kind = opts.calibration if opts.calibration != "none" else "chessboard"
+            centre = -_floor_board_origin(make_target(kind), opts.n_cameras)
         rig = ring_rig(opts.n_cameras, opts.radius, opts.height, tuple(opts.size), opts.fov, fps,
                        opts.layout, opts.dist, centre=centre)
     fps = rig.fps
@@ -511,6 +533,12 @@ def simulate(out_dir: str | os.PathLike, opts: SimOptions,
             sink.write(views)
             if progress:
                 progress(f + 1, total)
+    if opts.background_frames > 0:
+        paths = _video_paths(out_dir, rig, "background")
+        files.extend(paths)
+        with VideoSink(rig, paths, codec=opts.codec) as sink:
+            for _ in range(opts.background_frames):
+                sink.write([to_uint8(scene.empty_view(i), opts.noise, rng_noise) for i in range(len(rig.cameras))])
     n_cal = 0
     if opts.calibration != "none":
         n_cal = _write_calibration(out_dir, rig, opts, rng_calib, files, progress, n_frames, total)

@@ -47,12 +47,15 @@ def _frames(rig, out, stem="video"):
 def test_writes_the_recording_and_truth(plain_run):
     out, res = plain_run
     for name in ("rig.yaml", "rig_uncalibrated.yaml", "body.yaml", "video.avi", "truth.jsonl", "init.jsonl",
-                 "guess.yaml", "simulation.yaml", "meshes/abdomen.ply"):
+                 "guess.yaml", "simulation.yaml", "meshes/abdomen.ply", "background.avi"):
         assert os.path.isfile(out / name), name
     rig = load_rig(out / "rig.yaml")
     assert rig.layout.kind == "quad" and len(rig.cameras) == 4 and rig.cameras[0].size == SMALL
     assert not load_rig(out / "rig_uncalibrated.yaml", require_calibration=False).calibrated
     assert len(_frames(rig, out)) == res.n_frames == 4
+    empty = _frames(rig, out, "background")
+    assert len(empty) == S.DEFAULT_BACKGROUND_FRAMES
+    assert all(np.all(v == [0, 255, 0]) for v in empty[0])  # plain background, no subject, no noise
 
 
 def test_truth_round_trips_and_init_is_frame_0(plain_run, tmp_path):
@@ -64,6 +67,8 @@ def test_truth_round_trips_and_init_is_frame_0(plain_run, tmp_path):
     # the same poses as the motion itself (same seed stream)
     rng = np.random.default_rng(np.random.SeedSequence(0).spawn(4)[0])
     poses = M.punch(body, 4, 30.0, rng)
+    centre = np.mean([c.t_world_cam[:2] for c in res.rig.cameras], axis=0)  # the ring's centre
+    poses = M.yaw_poses(body, poses, 0.0, (0, 0), centre)
     for f, p in zip(truth, poses):
         np.testing.assert_allclose(f.T_array(body), forward_kinematics(body, p), atol=1e-9)
     write_poses(truth, tmp_path / "again.jsonl")
@@ -230,3 +235,21 @@ def test_cli_simulates_a_bvh_file(tmp_path):
                              "--fps", "20", "--size", "64x48", "--calibration", "none"])
     assert r.exit_code == 0, r.output
     assert len(read_poses(tmp_path / "b" / "truth.jsonl")) == 7  # 0.3 s at 20 frames/s
+
+
+@pytest.mark.slow
+def test_calibrate_recovers_the_simulated_world(tmp_path):
+    """The calibration recording is what mvtrack calibrate reads; its floor board is the world."""
+    S.simulate(tmp_path, _opts(n_frames=1, size=(320, 240), calibration="chessboard", calib_frames=24,
+                               noise=1.0, seed=3, save_labels=False))
+    r = CliRunner().invoke(main, ["-q", "calibrate", str(tmp_path / "rig_uncalibrated.yaml"),
+                                  str(tmp_path / "calib.avi"), "--target", str(tmp_path / "target.yaml"),
+                                  "-o", str(tmp_path / "calibrated.yaml"), "--floor", "--reference-frame", "0"])
+    assert r.exit_code == 0, r.output
+    truth = load_rig(tmp_path / "rig.yaml")
+    got = load_rig(tmp_path / "calibrated.yaml")
+    for a, b in zip(truth.cameras, got.cameras):
+        assert np.linalg.norm(a.t_world_cam - b.t_world_cam) < 0.03, a.name
+        cos = (np.trace(a.R_world_cam.T @ b.R_world_cam) - 1) / 2
+        assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 0.5, a.name
+        assert b.fx == pytest.approx(a.fx, rel=0.01)

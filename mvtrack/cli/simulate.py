@@ -92,19 +92,23 @@ def _human(n: int) -> str:
 @click.option("--calibration", type=click.Choice(["chessboard", "charuco", "none"]), default="chessboard",
               show_default=True, help="Also record a calibration board moved through the volume.")
 @click.option("--calib-frames", type=click.IntRange(min=1), default=40, show_default=True)
+@click.option("--background-frames", type=click.IntRange(min=0), default=10, show_default=True,
+              help="Frames of the empty room (background.avi) for background subtraction; 0: none.")
 @click.option("--save-labels", is_flag=True, help="Also write the true region images (labels/CAM/FRAME.png).")
 @click.option("--backend", default="auto", show_default=True,
               help="Region renderer backend: auto | numba | pyrender | egl | osmesa.")
 def simulate_cmd(out_dir, motion, bvh_map, n_frames, fps, speed, n_cameras, size, radius, height, fov, dist,
                  rig_path, layout, body_path, codec, seed, noise, blur, shading, background, texture_mode,
-                 texture_image, calibration, calib_frames, save_labels, backend):
+                 texture_image, calibration, calib_frames, background_frames, save_labels, backend):
     """Write a synthetic multi-view recording of a textured subject with its ground truth.
 
     \b
     OUTDIR gets rig.yaml (true cameras), rig_uncalibrated.yaml, body.yaml and
     meshes/, video.avi (quad; separate: video_CAM.avi), truth.jsonl (every
     frame), init.jsonl (frame 0), guess.yaml (a rough guess for fit-init),
-    calib.avi and target.yaml (unless --calibration none), simulation.yaml.
+    calib.avi and target.yaml (unless --calibration none), background.avi (the
+    empty room), simulation.yaml. The world: the calibration board's place on
+    the floor (calibrate --floor --reference-frame 0 recovers it).
     The same --seed gives the same files. A summary is printed on stdout.
     """
     from ..simulate import Appearance, SimOptions, simulate
@@ -118,7 +122,7 @@ def simulate_cmd(out_dir, motion, bvh_map, n_frames, fps, speed, n_cameras, size
                       dist=_dist(dist), layout=layout, codec=codec, seed=seed, noise=noise, blur=blur,
                       appearance=Appearance(shading, background, texture_mode, texture_image),
                       calibration=calibration, calib_frames=calib_frames, save_labels=save_labels,
-                      backend=backend)
+                      background_frames=background_frames, backend=backend)
     bar = None
     if progress_enabled():
         from tqdm import tqdm
