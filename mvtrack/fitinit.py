@@ -13,8 +13,16 @@ silhouette distance evaluated with the region renderer:
 - *coverage* term: every foreground pixel the model does not cover gives a
   residual equal to its distance to the nearest model pixel, whose 3D point is
   moved towards it;
+- *colour-class* terms (with the views): the parts are grouped by colour,
+  learnt from the views at the current pose, and the outline and coverage
+  terms are applied to each group's region against the pixels of its colour.
+  This places a limb seen against the trunk, which no silhouette shows. They
+  are used only where the colours tell the parts apart (a patterned outfit
+  falls back to the silhouettes);
 - *edge* term (optional): the model's internal occluding contours (a nearer part
-  over a farther one) against the distance transform of the image edges.
+  over a farther one) against the distance transform of the image edges;
+- a weak *prior* towards the rest angles of the joints (stiffer for twists),
+  which only decides what the images cannot (the twist of a round limb).
 
 All motion parameters of the body (the paper's motion vector, 6 + 3 x 11 for
 the default body) are refined by Levenberg-Marquardt on these residuals with
@@ -22,16 +30,20 @@ the analytic point Jacobian (eq. 8) chained with the projection Jacobian, and
 Cauchy weights. Per (view, part) group weights make the fit robust to one view
 where a part is hidden: a group whose typical residual is far above that of
 the same part in the other views is down-weighted. The fit runs coarse to fine
-on an image pyramid, and at the coarsest level the torso (root and the root's
-branching children) before the limbs, then everything.
+on an image pyramid: at the coarsest level the trunk (root and the root's
+branching children) before the limbs, then everything; at half size a random
+search over each limb's joints scored by the silhouette XOR escapes the local
+minima of the smooth cost (a limb inside the trunk's silhouette, legs crossed
+the wrong way), then everything again, at full size last.
 
 Optionally the body's overall size and the lengths of paired limbs are fitted
 as well (:func:`scale_body`), for a body model that is only an approximation
 of the subject.
 
 :func:`fit_pose` is the library entry point: it starts from any pose (a user's
-guess, or the tracker's current estimate when it re-fits a key frame). Pure
-array code; the renderer is the only heavy dependency.
+guess, or the tracker's current estimate when it re-fits a key frame, see
+:meth:`FitOptions.refine`). Pure array code; the renderer is the only heavy
+dependency.
 """
 
 from __future__ import annotations
@@ -45,10 +57,11 @@ import cv2
 import numpy as np
 
 from .body import Body
-from .camera import Camera, projection_jacobian
+from .camera import Camera
 from .errors import TrackingError
 from .imageops import level_camera
 from .kinematics import Pose, apply_increment, forward_kinematics
+from .rotations import exp_so3
 from .silhouette import iou, signed_distance
 
 log = logging.getLogger(__name__)
@@ -116,6 +129,8 @@ COLOUR_MIN_SPREAD = 6.0
 COLOUR_MERGE_SIGMAS = 3.0
 #: A pixel further than this many spreads from every part colour has no class.
 COLOUR_OUTLIER_SIGMAS = 4.0
+#: Consistency factor of the median absolute deviation for a Gaussian.
+MAD_TO_SIGMA = 1.4826
 #: Margin (px) of the box around model and foreground in which residuals are computed.
 ROI_MARGIN = 3
 #: The colour classes are used only if they agree with the model's labels on this
@@ -126,7 +141,7 @@ COLOUR_MIN_QUALITY = 0.5
 #: Iterations per stage, by name.
 DEFAULT_ITERATIONS = {"torso": 10, "limbs": 10, "all": 12, "body": 12, "search": 1}
 #: Stages run at each level by default (coarsest level first).
-DEFAULT_SCHEDULE = (("torso", "limbs", "all"), ("search", "all"), ("search", "all"))
+DEFAULT_SCHEDULE = (("torso", "limbs", "all"), ("search", "all"), ("all",))
 
 
 @dataclass(frozen=True)
@@ -403,10 +418,6 @@ def colour_classes(mean: np.ndarray, spread: np.ndarray, count: np.ndarray) -> l
 
 
 
-#: Consistency factor of the median absolute deviation for a Gaussian.
-MAD_TO_SIGMA = 1.4826
-
-
 def classify_colours(view: np.ndarray, fg: np.ndarray, colours: PartColours) -> np.ndarray:
     """(H, W) int colour class of each foreground pixel (-1: none / background).
 
@@ -579,9 +590,19 @@ def _points_from_pixels(cam: Camera, u: np.ndarray, v: np.ndarray, z: np.ndarray
 
 
 def _world_gradient(cam: Camera, p_cam: np.ndarray, g_img: np.ndarray) -> np.ndarray:
-    """(N, 2) image-space gradient -> (N, 3) gradient w.r.t. the world point."""
-    J = projection_jacobian(cam.K, np.zeros(5), p_cam)     # (N, 2, 3)
-    g_cam = np.einsum("ni,nij->nj", g_img, J)
+    """(N, 2) image-space gradient -> (N, 3) gradient w.r.t. the world point (pinhole).
+
+    ``g_img @ J`` with the pinhole projection Jacobian ``J`` (as
+    :func:`mvtrack.camera.projection_jacobian` without distortion), then into world axes.
+    """
+    K = cam.K
+    iz = 1.0 / p_cam[:, 2]
+    x, y = p_cam[:, 0] * iz, p_cam[:, 1] * iz
+    gu, gv = g_img[:, 0], g_img[:, 1]
+    g_cam = np.empty_like(p_cam)
+    g_cam[:, 0] = gu * K[0, 0] * iz
+    g_cam[:, 1] = (gu * K[0, 1] + gv * K[1, 1]) * iz
+    g_cam[:, 2] = -(gu * (K[0, 0] * x + K[0, 1] * y) + gv * K[1, 1] * y) * iz
     return g_cam @ cam.R_world_cam.T
 
 
@@ -837,6 +858,20 @@ def _inv_right_jacobian(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + 0.5 * K + c * (K @ K)
 
 
+def joint_prior_cost(body: Body, pose: Pose, twist_factor: float = TWIST_PRIOR_FACTOR) -> float:
+    """The cost of :func:`joint_prior` alone (batched rotation logarithms)."""
+    R = pose.R_local[body.parent_index >= 0]
+    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) * 0.5, -1.0, 1.0)
+    th = np.arccos(cos)
+    if np.any(th > np.pi - 1e-3):                     # near a half turn: the exact path
+        return joint_prior(body, pose, twist_factor)[0]
+    v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
+    s = np.where(th < 1e-6, 0.5, th / (2.0 * np.sin(np.maximum(th, 1e-12))))
+    w = v * s[:, None]
+    c = np.array([1.0, 1.0, twist_factor])
+    return float(0.5 * np.sum(c * w * w))
+
+
 def joint_prior(body: Body, pose: Pose, twist_factor: float = TWIST_PRIOR_FACTOR
                 ) -> tuple[float, np.ndarray, np.ndarray]:
     """Prior ``1/2 sum_j sum_k c_k w_jk^2`` on the local rotation vectors of non-root parts.
@@ -997,15 +1032,22 @@ class _Fitter:
                 if len(cols) == 0:
                     continue
                 for _k in range(SEARCH_CANDIDATES):
-                    delta = np.zeros(self.kin.n)
-                    delta[cols] = rng.normal(0.0, SEARCH_SIGMA, len(cols))
-                    cand = apply_increment(self.body, self.pose, delta)
+                    cand = self.pose.copy()
+                    for j in chain:
+                        cand.R_local[j] = cand.R_local[j] @ exp_so3(self._part_axes(j) @ rng.normal(
+                            0.0, SEARCH_SIGMA, len(self.body.parts[j].dof)))
                     s = score(cand)
                     n_eval += 1
                     if s < best:
                         best, self.pose = s, cand
         self.stages.append(StageLog(level, "search", rounds, n_eval, float(start), float(best)))
         log.debug("fit-init: level %d search %d renders xor %d -> %d px", level, n_eval, start, best)
+
+    def _part_axes(self, j: int) -> np.ndarray:
+        """(3, k) unit axes of part j's rotation dofs (its dofs must all be rotations)."""
+        from .body import DOF_NAMES
+
+        return np.eye(3)[:, [DOF_NAMES.index(d) - 3 for d in self.body.parts[j].dof]]
 
     def run_stage(self, level: int, lviews: list[_LevelView], stage: str, max_iter: int,
                   scale_px: float) -> None:
@@ -1039,7 +1081,7 @@ class _Fitter:
         def total_cost(terms, G, logf, pose):
             c = _cost(terms, G)
             if joint_w > 0:
-                c += joint_w * joint_prior(self.body, pose)[0]
+                c += joint_w * joint_prior_cost(self.body, pose)
             if with_body:
                 c += prior_w * float(np.sum(logf ** 2))
             return c

@@ -430,6 +430,31 @@ def test_cli_json_fit_body_and_at_heading(recording, body, tmp_path):
     assert fitted.names == body.names
 
 
+def test_cli_pose_file_guess_and_background_image(recording, body, tmp_path):
+    """A pose-file guess (moved by --at), a quad background image, silhouettes only, -o -."""
+    from mvtrack.posefile import PoseFrame, parse_pose_line, write_poses
+    from mvtrack.rig import load_rig
+    from mvtrack.video import open_video
+
+    rec, truth = recording
+    rig = load_rig(rec / "rig.yaml")
+    bg = next(iter(open_video(rig, str(rec / "background.avi"))))
+    quad = np.zeros((480, 640, 3), np.uint8)
+    for k, name in enumerate(rig.layout.tiles):
+        r, c = divmod(k, 2)
+        quad[r * 240:(r + 1) * 240, c * 320:(c + 1) * 320] = bg[rig.names.index(name)]
+    cv2.imwrite(str(tmp_path / "bg.png"), quad)
+    guess = perturbed(truth, np.random.default_rng(4), 0.0, 10.0)
+    write_poses([PoseFrame.from_T(0, 0.0, "ok", body, forward_kinematics(body, guess))], tmp_path / "g.jsonl")
+    r = run_cli(["fit-init", rec / "rig.yaml", rec / "video.avi", "--body", "configs/body_default.yaml",
+                 "--guess", tmp_path / "g.jsonl", "--at", f"{truth.t_root[0] + 0.1},{truth.t_root[1]}",
+                 "--background", tmp_path / "bg.png", "--no-colours", "-o", "-"])
+    assert r.exit_code == 0, r.output
+    line = [ln for ln in r.output.splitlines() if ln.startswith("{")][0]
+    pf = parse_pose_line(line)
+    assert mean_joint_error(body, pf.T_array(body), forward_kinematics(body, truth)) < 0.03
+
+
 def test_cli_errors(recording, tmp_path):
     rec, _ = recording
     base = ["fit-init", rec / "rig.yaml", rec / "video.avi", "--body", "configs/body_default.yaml",

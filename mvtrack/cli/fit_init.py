@@ -120,14 +120,14 @@ def _backgrounds(rig, videos: list[str], background: tuple[str, ...]):
     return [background_from_frames([f[i] for f in frames]) for i in range(len(rig.cameras))]
 
 
-def _print_table(names, before, after, stream=None) -> None:
+def _print_table(names, before, after, err: bool = False) -> None:
     rows = [("view", "IoU before", "IoU after")]
     rows += [(n, f"{b:.3f}", f"{a:.3f}") for n, b, a in zip(names, before, after)]
     rows.append(("mean", f"{np.mean(before):.3f}", f"{np.mean(after):.3f}"))
     widths = [max(len(r[k]) for r in rows) for k in range(3)]
     for r in rows:
         click.echo("  ".join(c.ljust(w) if k == 0 else c.rjust(w) for k, (c, w) in enumerate(zip(r, widths))),
-                   file=stream)
+                   err=err)
 
 
 @command("fit-init")
@@ -254,11 +254,11 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
                 p = os.path.join(overlay_dir, f"{c.name}_{tag}.png")
                 if not cv2.imwrite(p, overlay_image(v, lab, m)):
                     raise OutputError(f"{p}: cannot write the overlay image")
-    out = None if output != "-" else click.get_text_stream("stderr")
+    err = output == "-"          # the pose itself went to stdout: the report goes to stderr
     if as_json:
-        click.echo(json.dumps(report), file=out)
+        click.echo(json.dumps(report), err=err)
     else:
-        _print_table([c.name for c in cams], res.iou_before, res.iou_after, stream=out)
+        _print_table([c.name for c in cams], res.iou_before, res.iou_after, err=err)
 
 
 def _spec_keys(path: str) -> set:
