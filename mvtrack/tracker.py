@@ -780,11 +780,9 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
                 delta_pred = options.predict_damping * increment_between(body, prev_pose, pose)
             tracker.check_views()
             new_pose, res = tracker.solve_frame(pose, renders, delta_pred)
-            _flag_jump(res, pose, new_pose, fps)
             if res.status == STATUS_DIVERGED and delta_pred is not None:
                 # the prediction may have thrown the solve off: retry from the reference pose
                 new_pose2, res2 = tracker.solve_frame(pose, renders, None)
-                _flag_jump(res2, pose, new_pose2, fps)
                 if res2.status == STATUS_OK or res2.residual < res.residual:
                     new_pose, res = new_pose2, res2
                     res.flags = sorted(set(res.flags) | {"retried"})
@@ -792,6 +790,8 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
                     res.residual > LOST_RESIDUAL_RATIO * max(float(np.median(history)), LOST_RESIDUAL_FLOOR):
                 res.status = STATUS_LOST
                 res.flags = sorted(set(res.flags) | {"residual_high"})
+            # flagged only: retrying a jumping solve without the prediction measured worse (pitch)
+            _flag_jump(res, pose, new_pose, fps)
             if lost and res.status == STATUS_OK:
                 # a frame-to-frame residual cannot tell a re-acquired body from a model resting on the
                 # background: without a recovery (a key-frame re-fit), frames after a loss stay lost
