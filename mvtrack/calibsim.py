@@ -487,7 +487,7 @@ def _board_centre_offset(target: Target) -> np.ndarray:
     return np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])
 
 
-def _neighbour_sets(rig: Rig, centre: np.ndarray, singles: bool = True) -> list[tuple[int, ...]]:
+def _neighbour_sets(rig: Rig, centre: np.ndarray, singles: bool = False) -> list[tuple[int, ...]]:
     """Single cameras (``singles``) and pairs of cameras neighbouring in azimuth about ``centre``."""
     n = len(rig.cameras)
     az = [np.arctan2(*(c.t_world_cam - centre)[[1, 0]]) for c in rig.cameras]
@@ -529,11 +529,13 @@ def board_sees_whole(cam: Camera, target: Target, T_world_board: np.ndarray,
 def board_poses(rig: Rig, target: Target, n_frames: int, rng: np.random.Generator,
                 floor_first: bool = False, roll: float = DEFAULT_ROLL,
                 spread: float = 0.3, tilt: float = MAX_TILT, partial: float = 0.0,
-                singles: bool = True) -> np.ndarray:
+                singles: bool = False) -> np.ndarray:
     """(n, 4, 4) T_world_board for a board carried through the capture volume.
 
-    Frames cycle through single cameras (unless ``singles`` is False) and
-    neighbouring pairs; each pose
+    Frames cycle through neighbouring pairs of cameras (and single cameras
+    with ``singles``; a pair that cannot see the board whole together gives
+    way to its first camera alone). Pairs see the board obliquely, which
+    pins focal lengths down, and link the cameras. Each pose
     faces its viewers (normal tilted by up to ``tilt``, rolled in-plane by up
     to ``roll``), sits at a random place between the volume centre and its
     viewers (``spread``: the random offset as a fraction of the viewing
@@ -553,6 +555,9 @@ def board_poses(rig: Rig, target: Target, n_frames: int, rng: np.random.Generato
         poses.append(floor_board_pose(target))
     k = 0
     while len(poses) < n_frames:
+        if not sets:
+            raise ValueError(f"no board pose that a camera of the rig sees whole "
+                             f"({target.describe()})")
         viewers = sets[k % len(sets)]
         k += 1
         eyes = np.array([rig.cameras[i].t_world_cam for i in viewers])
@@ -581,7 +586,14 @@ def board_poses(rig: Rig, target: Target, n_frames: int, rng: np.random.Generato
                 poses.append(T)
                 break
         else:
+            # these cameras cannot see the board whole together: fall back to
+            # the first alone (or drop a single camera that never can)
             log.debug("no pose found for viewers %s", viewers)
+            i = sets.index(viewers)
+            if len(viewers) > 1 and (viewers[0],) not in sets:
+                sets[i] = (viewers[0],)
+            else:
+                sets.pop(i)
     return np.array(poses[:n_frames])
 
 

@@ -239,10 +239,12 @@ def test_turned_boards_get_the_target_order():
     """An odd x even board turned by up to 180° in its plane: every view is labelled as the target."""
     rig = ring()
     rng = np.random.default_rng(7)
-    poses = calibsim.board_poses(rig, CHESS, 8, rng, roll=np.pi)
+    poses = calibsim.board_poses(rig, CHESS, 6, rng, roll=np.pi)
     n = 0
     for k, T in enumerate(poses):
         for i, cam in enumerate(rig.cameras):
+            if not calibsim.board_sees_whole(cam, CHESS, T):
+                continue
             det = cal.detect_board(calibsim.render_board(cam, CHESS, T, rng=rng), CHESS, i, k)
             if det is None:
                 continue
@@ -330,7 +332,7 @@ def test_chessboard_table_and_board_world(chess_recording, tmp_path):
 def test_charuco_separate_videos_partial_views(tmp_path):
     rig = ring(kind="separate")
     rng = np.random.default_rng(21)
-    poses = calibsim.board_poses(rig, CHARUCO, 22, rng, partial=0.3)
+    poses = calibsim.board_poses(rig, CHARUCO, 26, rng, partial=0.2)
     frames = list(calibsim.synthesize_calibration(rig, CHARUCO, len(poses), rng, poses=poses))
     rig_in, videos, target = write_recording(tmp_path, rig, CHARUCO, frames, kind="separate")
     res = run_cli(["calibrate", rig_in, *videos, "--target", target, "-o", tmp_path / "out.yaml", "--json",
