@@ -672,15 +672,6 @@ def arm_lift(body: Body, n_frames: int, fps: float, rng: np.random.Generator | N
     return out
 
 
-def _stand_legs(x=0.0, y=0.0, heading=0.0, width=0.10, t=(0.0,)):
-    """Keys of both feet planted beside (x, y) facing ``heading`` (deg)."""
-    h = np.radians(heading)
-    left = np.array([-np.sin(h), np.cos(h)])
-    r = [(tt, x - width * left[0], y - width * left[1], 0.0, heading, 0.0) for tt in t]
-    l_ = [(tt, x + width * left[0], y + width * left[1], 0.0, heading, 0.0) for tt in t]
-    return r, l_
-
-
 #: Rest arms: wrist beside the thigh, elbows slightly bent and pointing back.
 ARM_REST_R = (0.04, -0.21, -0.24, -1.0, -0.2, 0.0)
 ARM_REST_L = (0.04, 0.21, -0.24, -1.0, 0.2, 0.0)
@@ -903,19 +894,8 @@ def walk(body: Body, n_frames: int, fps: float, rng: np.random.Generator | None 
 #: Fighting guard (wrist, elbow pole in the chest frame) of an orthodox stance.
 GUARD_R = (0.20, -0.08, 0.28, -0.3, -0.6, -1.0)
 GUARD_L = (0.30, 0.10, 0.28, -0.2, 0.5, -1.0)
-#: Orthodox stance: root heading (deg), feet (x, y, heading) relative to the root.
+#: Orthodox stance: root heading (deg).
 STANCE_HEADING = -30.0
-STANCE_R = (-0.17, -0.17, -55.0)
-STANCE_L = (0.22, 0.08, -15.0)
-
-
-def _stance_rows(t, base=(0.0, 0.0), heading=0.0, foot=STANCE_R):
-    """One leg key (t, x, y, 0, heading, 0) of a stance foot given in a frame at ``base``/``heading``."""
-    h = np.radians(heading)
-    c, s = np.cos(h), np.sin(h)
-    x = base[0] + c * foot[0] - s * foot[1]
-    y = base[1] + s * foot[0] + c * foot[1]
-    return (t, x, y, 0.0, heading + foot[2] - STANCE_HEADING if foot is not None else heading, 0.0)
 
 
 def _neutral_feet(t, side):
