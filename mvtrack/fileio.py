@@ -79,6 +79,7 @@ def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
             except OSError as exc:
                 raise OutputError(f"{path}: cannot write: {exc.strerror}") from None
         try:
+            os.chmod(tmp, _umask_mode())
             os.replace(tmp, target)
         except OSError as exc:
             raise OutputError(f"{path}: cannot write: {exc.strerror}") from None
@@ -86,6 +87,13 @@ def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+def _umask_mode() -> int:
+    """The mode a plain ``open(path, "w")`` would give (mkstemp makes 0600 files)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -127,6 +135,7 @@ def commit_tmp(tmp: str, path: str | os.PathLike) -> None:
                 shutil.copyfileobj(src, dst)
             os.unlink(tmp)
         else:
+            os.chmod(tmp, _umask_mode())
             os.replace(tmp, target)
     except OutputError:
         with contextlib.suppress(OSError):

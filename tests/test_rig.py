@@ -103,3 +103,12 @@ def test_bad_rig_messages(text, message):
 def test_missing_rig_file(tmp_path):
     with pytest.raises(ConfigError, match="file not found"):
         load_rig(tmp_path / "nope.yaml")
+
+
+def test_written_files_get_normal_permissions(tmp_path):
+    """Atomic writes go through mkstemp (0600); the result must respect the umask like open()."""
+    import os
+
+    write_rig(parse_rig(GOOD), tmp_path / "rig.yaml")
+    (tmp_path / "plain.txt").write_text("x")
+    assert os.stat(tmp_path / "rig.yaml").st_mode & 0o777 == os.stat(tmp_path / "plain.txt").st_mode & 0o777
