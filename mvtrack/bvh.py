@@ -13,7 +13,8 @@ Import (:func:`bvh_to_poses`):
 - Joints are mapped to the body's parts by a name map (:class:`BvhMap`, YAML,
   :data:`DEFAULT_NAMES` covers CMU, Mixamo, DAZ/Poser and mvtrack's own
   export); names compare case-insensitively, ignoring a ``prefix:`` and any
-  non-alphanumerics. Unmapped parts keep their rest pose relative to their parent.
+  non-alphanumerics. Unmapped parts keep their rest pose relative to their
+  parent; the body's root part, if no name matches, follows the file's root joint.
 - Axes: the file's up and forward axes (default y up, subject facing +z, the
   CMU convention) become the world's z and x; lengths scale so that the
   file's right leg (hip-knee-ankle, or hip-knee where the shin has no child
@@ -444,11 +445,8 @@ def resolve_map(bvh: Bvh, body: Body, m: BvhMap) -> _Mapping:
                 break
     root = int(np.flatnonzero(body.parent_index < 0)[0])
     if root not in joint:
-        # fall back to the file's root joint for the body's root part
-        if 0 in used:
-            raise InputError(f"{bvh.source}: no joint for the body's root part "
-                             f"{body.names[root]!r} (tried {', '.join(m.parts.get(body.names[root], ()))}); "
-                             f"name it in a --bvh-map")
+        # the body's root part follows the file's root joint (shared, e.g. with the
+        # pelvis, when the file has no spine joint of its own)
         joint[root] = 0
     ends: dict[int, tuple[int, ...]] = {}
     for p, j in joint.items():

@@ -194,6 +194,19 @@ def test_ring_rig_geometry():
         S.ring_rig(3, layout="quad")
 
 
+def test_image_texture_wraps_the_image_round_the_part(tmp_path):
+    img = np.zeros((20, 40, 3), np.uint8)
+    img[:, :20] = (255, 0, 0)  # left half blue (BGR), right half red
+    img[:, 20:] = (0, 0, 255)
+    cv2.imwrite(str(tmp_path / "t.png"), img)
+    tx = T.image_texture(tmp_path / "t.png", scale=0.5)
+    # angle -pi/2 (the -y side) -> u = 1/4 of the width (blue); +pi/2 -> 3/4 (red)
+    col = tx(np.array([[0.0, -0.1, 0.05], [0.0, 0.1, 0.05]]))
+    np.testing.assert_allclose(col, [[1, 0, 0], [0, 0, 1]])
+    with pytest.raises(Exception, match="cannot read the texture image"):
+        T.image_texture(tmp_path / "missing.png")
+
+
 def test_textures_are_seeded_and_live_in_the_part_frame(body):
     a = T.outfit(body, np.random.default_rng(5))
     b = T.outfit(body, np.random.default_rng(5))
@@ -225,11 +238,45 @@ def test_cli_simulate_arm_lift_and_errors(tmp_path):
     assert r.exit_code == 2
 
 
-def test_cli_simulates_a_bvh_file(tmp_path):
-    from tests.test_bvh import _text
+#: A minimal BVH: hips, legs with the body's lengths (cm), 4 frames at 10 frames/s.
+CLIP_BVH = """HIERARCHY
+ROOT Hips
+{
+  OFFSET 0 0 0
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+  JOINT RightUpLeg
+  {
+    OFFSET -9 0 0
+    CHANNELS 3 Zrotation Xrotation Yrotation
+    JOINT RightLeg
+    {
+      OFFSET 0 -43 0
+      CHANNELS 3 Zrotation Xrotation Yrotation
+      JOINT RightFoot
+      {
+        OFFSET 0 -39 0
+        CHANNELS 3 Zrotation Xrotation Yrotation
+        End Site
+        {
+          OFFSET 0 -5 15
+        }
+      }
+    }
+  }
+}
+MOTION
+Frames: 4
+Frame Time: 0.1
+0 88 0 0 0 0 0 0 0 0 0 0 0 0 0
+0 88 5 0 0 10 0 -20 0 0 30 0 0 0 0
+0 88 10 0 0 20 0 -40 0 0 60 0 0 0 0
+0 88 15 0 0 30 0 -20 0 0 30 0 0 0 0
+"""
 
+
+def test_cli_simulates_a_bvh_file(tmp_path):
     path = tmp_path / "clip.bvh"
-    path.write_text(_text())
+    path.write_text(CLIP_BVH)
     runner = CliRunner()
     r = runner.invoke(main, ["-q", "simulate", "-o", str(tmp_path / "b"), "--motion", str(path),
                              "--fps", "20", "--size", "64x48", "--calibration", "none"])
