@@ -302,8 +302,13 @@ def _robust_weight(kind, c, r):
 
 @njit(cache=True, fastmath=True, nogil=True)
 def _accumulate_kernel(p_part, ref, wstat, part_start, T_world_part, R_cw, t_cw, fx, fy, cx, cy,
-                       stack, robust_kind, robust_c, do_matrix, photo_prior, M, vec, stats, resid):
+                       stack, robust_kind, robust_c, do_matrix, photo_prior, vis_labels, vis_stride,
+                       M, vec, stats, resid):
     """One view: residuals into ``resid`` and, when ``do_matrix``, blocks into M (P,6,6), vec (P,6).
+
+    ``vis_stride > 0``: ``vis_labels`` is a region image of the view at (about) the
+    current estimate, ``vis_stride`` of its pixels per level pixel; a point whose
+    warped position shows another part there is occluded and left out.
 
     ``photo_prior > 0``: a brightness gain and offset of each part in this view are
     unknowns too, eliminated in place (Schur complement), damped by ``photo_prior``
@@ -368,6 +373,12 @@ def _accumulate_kernel(p_part, ref, wstat, part_start, T_world_part, R_cw, t_cw,
             if not (u >= 0.0 and u < umax and v >= 0.0 and v < vmax):
                 resid[k] = np.nan
                 continue
+            if vis_stride > 0:
+                uf = int((u + 0.5) * vis_stride)
+                vf = int((v + 0.5) * vis_stride)
+                if vf < vis_labels.shape[0] and uf < vis_labels.shape[1] and vis_labels[vf, uf] != j + 1:
+                    resid[k] = np.nan
+                    continue
             u0 = int(u)
             v0 = int(v)
             a = u - u0
@@ -628,7 +639,8 @@ class NormalEquations:
 
 def accumulate(ne: NormalEquations, pts: PointSet, T_world_part: np.ndarray, T_cam_world: np.ndarray,
                K: np.ndarray, stack: np.ndarray, robust_kind: int, robust_c,
-               resid: np.ndarray, do_matrix: bool = True, photo_prior: float = 0.0) -> None:
+               resid: np.ndarray, do_matrix: bool = True, photo_prior: float = 0.0,
+               vis_labels: np.ndarray | None = None, vis_stride: int = 0) -> None:
     """Add one view's brightness-constancy equations to ``ne`` (fused numba pass).
 
     Args:
@@ -645,11 +657,19 @@ def accumulate(ne: NormalEquations, pts: PointSet, T_world_part: np.ndarray, T_c
         photo_prior: > 0 makes a brightness gain and offset of each part in this view
             unknowns of the same least squares (eliminated, never returned), damped by
             this fraction of their own diagonal; 0 = brightness constancy as in the paper.
+        vis_labels, vis_stride: optional (H, W) uint8 region image of the view at the
+            current estimate and its pixels per level pixel (``2**level``): points whose
+            warped position shows another part are occluded and dropped.
     """
     _accumulate_kernel(pts.p_part, pts.ref, pts.weight, pts.part_start, T_world_part,
                        T_cam_world[:3, :3], T_cam_world[:3, 3], float(K[0, 0]), float(K[1, 1]),
                        float(K[0, 2]), float(K[1, 2]), stack, int(robust_kind), _per_part(robust_c, len(pts.part_start) - 1),
-                       bool(do_matrix), float(photo_prior), ne.M, ne.v, ne.stats, resid)
+                       bool(do_matrix), float(photo_prior),
+                       _NO_LABELS if vis_labels is None else vis_labels, 0 if vis_labels is None else int(vis_stride),
+                       ne.M, ne.v, ne.stats, resid)
+
+
+_NO_LABELS = np.zeros((1, 1), np.uint8)
 
 
 def _per_part(c, P: int) -> np.ndarray:

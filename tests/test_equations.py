@@ -234,3 +234,32 @@ def test_builder_on_rotated_two_part_body_equals_explicit_rows(rng):
     w = pts.weight[valid][:, None]
     np.testing.assert_allclose(H, A.T @ (w * A), rtol=1e-9, atol=1e-9 * np.abs(H).max())
     np.testing.assert_allclose(g, (w * A).T @ (-r), rtol=1e-9, atol=1e-9 * np.abs(g).max())
+
+
+def test_points_occluded_at_the_estimate_are_left_out(body, rng):
+    """With a region image at the estimate, a point whose warped pixel shows another part gives no row."""
+    cols = eq.Columns(body)
+    T = forward_kinematics(body, random_pose(body, rng))
+    img, gx, gy = analytic_stack()
+    stack = eq.make_stack(img, gx, gy)
+    cam = camera_facing()
+    pts = random_points(body, T, rng, per_part=50)
+    uv, _ = project_points(body, T, pts, cam)
+    labels = np.zeros((H, W), np.uint8)
+    iu = np.clip(np.floor(uv[:, 0] + 0.5).astype(int), 0, W - 1)
+    iv = np.clip(np.floor(uv[:, 1] + 0.5).astype(int), 0, H - 1)
+    labels[iv, iu] = pts.part + 1                          # every point visible ...
+    hidden = pts.part == body.index["chest"]
+    labels[iv[hidden], iu[hidden]] = body.index["upper_arm_r"] + 1   # ... but the chest's
+    ne = eq.NormalEquations(len(body.parts), cols.n)
+    res = np.zeros(pts.n)
+    eq.accumulate(ne, pts, T, cam.T_cam_world, cam.K, stack, 0, 1.0, res, vis_labels=labels, vis_stride=1)
+    ne0 = eq.NormalEquations(len(body.parts), cols.n)
+    res0 = np.zeros(pts.n)
+    eq.accumulate(ne0, pts, T, cam.T_cam_world, cam.K, stack, 0, 1.0, res0)
+    inside = np.isfinite(res0)
+    assert np.all(np.isnan(res[hidden & inside]))
+    keep = ~hidden & inside
+    # collisions of two points on one pixel aside, the others keep their rows
+    assert np.isfinite(res[keep]).mean() > 0.9
+    assert ne.n_equations < ne0.n_equations

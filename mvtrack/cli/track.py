@@ -44,13 +44,16 @@ def _camera_subset(rig, cameras: str | None):
 @click.option("--predict/--no-predict", default=None,
               help="Start each frame from a damped constant-velocity prediction [default: on].")
 @click.option("--joint-limits/--no-joint-limits", default=None, help="Soft joint-angle limits [default: on].")
+@click.option("--visibility/--no-visibility", default=None,
+              help="Leave out model points the model occludes at the current estimate (one region render "
+                   "per frame) [default: on].")
 @click.option("--backend", type=click.Choice(["numba", "pyrender", "egl", "osmesa", "auto"]), default="numba",
               show_default=True, help="Renderer of the model's region and depth images.")
 @click.option("--resume", is_flag=True,
               help="Continue an interrupted run: keep the complete frames of the output (-o), append the "
                    "rest (same result as an uninterrupted run with the same options).")
 def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, frames, iterations, levels,
-              robust, predict, joint_limits, backend, resume):
+              robust, predict, joint_limits, visibility, backend, resume):
     """Track the body through the VIDEO(s) of the RIG from an initial pose.
 
     VIDEO is one quad video (layout quad) or one video per camera in rig order
@@ -89,7 +92,7 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
     init_T = init.T_array(body, reader.source)
     opts = TrackOptions(backend=backend)
     changes = {k: v for k, v in dict(iterations=iterations, levels=levels, robust=robust, predict=predict,
-                                      joint_limits=joint_limits).items() if v is not None}
+                                      joint_limits=joint_limits, visibility=visibility).items() if v is not None}
     opts = replace(opts, **changes)
     state = None
     if resume:
