@@ -1,0 +1,674 @@
+"""Absolute image terms of the tracker (issue 10): the increments anchored to the images.
+
+The frame-to-frame flow equations (:mod:`mvtrack.equations`) compare frame
+``t+1`` with frame ``t`` at the model points of the estimate of frame ``t``:
+an error of that estimate is never seen again, so errors integrate. The terms
+here compare the model with the images *absolutely*; they go into the same
+stacked least-squares system of every Gauss-Newton iteration (the per-part
+6x6 blocks of :class:`mvtrack.equations.NormalEquations`), so there is still
+one solve per iteration:
+
+(a) **silhouette**: each view's foreground silhouette (background subtraction
+    against a per-view background model, :mod:`mvtrack.silhouette`) gives a
+    signed distance field ``D`` (px, negative inside). The model's outline
+    pixels (rendered at the frame's reference pose, back-projected with their
+    depth to points fixed on their parts, like the flow points) should lie on
+    the silhouette's boundary: residual ``r = D(u, v)`` at the point's current
+    projection, row ``grad D . d(u,v)/d(pose)`` -- the flow row with the image
+    gradient replaced by the distance field's gradient, so the same fused
+    kernel accumulates it (:func:`mvtrack.equations.accumulate` with the
+    stack ``(D, Dx, Dy)`` and reference 0). Weighted so that one outline point
+    carries ``silhouette_weight`` times the information of an average flow
+    point of the same iteration (contrast-free: a pixel of outline error
+    counts like a pixel of flow misalignment), Huber-robust.
+(b) **template**: each part's appearance registered at a key frame (the model
+    points of every view with their grey level then) is compared with the
+    current image at the points' current projections (analysis by synthesis
+    with the key frame as the texture). Points are used in a view only where
+    the render at the reference pose shows them (their part, at their depth).
+    Re-registered at trusted key frames (:mod:`mvtrack.keyframes`).
+
+Pure computation on arrays (numba kernels); the tracker owns the loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+import cv2
+import numpy as np
+from numba import njit
+
+from . import equations as eq
+from .imageops import gradient_stack, half
+from .silhouette import Background, SilhouetteOptions, clean_mask
+
+log = logging.getLogger(__name__)
+
+#: Huber threshold of the silhouette residual (level pixels): beyond it an outline point pulls
+#: with constant force (a limb far outside the silhouette still pulls it back, boundedly).
+SIL_HUBER_PX = 1.5
+#: Gaussian blur (level-0 px) of the distance field: its gradient is continuous across pixel steps.
+SIL_SMOOTH_SIGMA = 1.0
+#: Taps of that blur.
+SIL_SMOOTH_TAPS = 5
+#: Outline points are the model's foreground pixels with a background neighbour, sampled every
+#: ``2**level * SIL_STRIDE``-th pixel at each level.
+SIL_STRIDE = 1
+#: Signed distance (level-0 px) of an outline pixel's centre from the outline: the pixel is the
+#: model's outermost one, whose centre lies on average half a pixel inside.
+OUTLINE_INSET_PX = 0.5
+#: Fallback information ratio (grey^2/px^2: a flow point's squared gradient) when a pass has no
+#: flow points to compare with.
+FALLBACK_INFO_RATIO = 100.0
+#: A template point is seen in a view when the render at the reference pose shows its part at
+#: its depth within this (m) (depth of a limb's surface: a few centimetres).
+TEMPLATE_DEPTH_TOL = 0.03
+#: Template points are sampled every ``2**level * TEMPLATE_STRIDE``-th render pixel.
+TEMPLATE_STRIDE = 2
+#: Static weight of template points on region boundaries (their grey level mixes surfaces).
+TEMPLATE_BOUNDARY_WEIGHT = 0.3
+#: MAD -> sigma; smallest robust scale of the template residual (grey levels).
+MAD_TO_SIGMA = 1.4826
+TEMPLATE_MIN_SIGMA = 3.0
+#: Huber constant of the template residual in units of its robust scale.
+TEMPLATE_ROBUST_K = 1.345
+
+
+# ---------------------------------------------------------------------------
+# foreground silhouettes, fast
+
+
+@njit(cache=True, fastmath=True, nogil=True)
+def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, out):
+    """Foreground decision per pixel (the colour model of :func:`mvtrack.silhouette.distortion_score`)."""
+    H, W = out.shape
+    for v in range(H):
+        for u in range(W):
+            i0 = np.float32(view[v, u, 0])
+            i1 = np.float32(view[v, u, 1])
+            i2 = np.float32(view[v, u, 2])
+            b0 = mean[v, u, 0]
+            b1 = mean[v, u, 1]
+            b2 = mean[v, u, 2]
+            alpha = (i0 * b0 + i1 * b1 + i2 * b2) / bb[v, u]
+            d0 = i0 - alpha * b0
+            d1 = i1 - alpha * b1
+            d2 = i2 - alpha * b2
+            cd = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            db = (alpha - 1.0) * bnorm[v, u]
+            s = cd if cd > db else db
+            if alpha < shadow_min and -db > s:
+                s = -db
+            out[v, u] = 1 if s > thr[v, u] else 0
+
+
+@njit(cache=True, fastmath=True, nogil=True)
+def _majority3(src, out):
+    """3x3 majority of a 0/1 image (replicated border): equals a 3x3 median of the score > 1."""
+    H, W = src.shape
+    for v in range(H):
+        vm = v - 1 if v > 0 else 0
+        vp = v + 1 if v < H - 1 else H - 1
+        for u in range(W):
+            um = u - 1 if u > 0 else 0
+            up = u + 1 if u < W - 1 else W - 1
+            n = (src[vm, um] + src[vm, u] + src[vm, up] + src[v, um] + src[v, u] + src[v, up]
+                 + src[vp, um] + src[vp, u] + src[vp, up])
+            out[v, u] = 1 if n >= 5 else 0
+
+
+class ForegroundModel:
+    """Per-view background model, precomputed for :meth:`mask` (thread-safe, read-only).
+
+    The decision equals :func:`mvtrack.silhouette.foreground_mask` (same colour
+    model, threshold and morphology; the 3x3 median of the score is a 3x3
+    majority of its decision, which is the same thing).
+    """
+
+    def __init__(self, background: Background, options: SilhouetteOptions = SilhouetteOptions()):
+        self.options = options
+        B = np.ascontiguousarray(background.mean, np.float32)
+        self.mean = B
+        self.bb = (np.einsum("hwc,hwc->hw", B, B) + 1.0).astype(np.float32)
+        self.bnorm = np.linalg.norm(B, axis=2).astype(np.float32)
+        self.sigma = None if background.sigma is None else np.maximum(background.sigma, 1.0).astype(np.float32)
+        if self.sigma is not None:
+            self.thr = np.maximum(options.threshold * self.sigma, options.min_difference).astype(np.float32)
+        else:
+            self.thr = None
+        self.shape = B.shape[:2]
+
+    def raw(self, view: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 BGR -> (H, W) uint8 0/1 decision after the 3x3 median."""
+        from .silhouette import RAYLEIGH_MEDIAN, colour_distortion
+
+        opt = self.options
+        thr = self.thr
+        if thr is None:  # a single-frame background: the noise from this image
+            _, cd = colour_distortion(view, self.mean)
+            s = max(1.0, float(np.median(cd)) / RAYLEIGH_MEDIAN)
+            thr = np.full(self.shape, max(opt.threshold * s, opt.min_difference), np.float32)
+        dec = np.empty(self.shape, np.uint8)
+        _score_kernel(np.ascontiguousarray(view), self.mean, self.bb, self.bnorm, thr,
+                      np.float32(opt.shadow_min_brightness), dec)
+        if opt.median_px >= 3:
+            out = np.empty_like(dec)
+            _majority3(dec, out)
+            dec = out
+        return dec
+
+    def mask(self, view: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 BGR -> (H, W) bool foreground silhouette."""
+        return clean_mask(self.raw(view), self.options)
+
+
+def signed_distance_fast(mask: np.ndarray) -> np.ndarray:
+    """:func:`mvtrack.silhouette.signed_distance` with the 5x5 distance mask (max error ~2%)."""
+    m8 = np.asarray(mask, np.uint8)
+    H, W = m8.shape
+    if not m8.any():
+        return np.full((H, W), float(np.hypot(H, W)), np.float32)
+    if m8.all():
+        return np.full((H, W), -float(np.hypot(H, W)), np.float32)
+    d_out = cv2.distanceTransform(1 - m8, cv2.DIST_L2, 5)
+    d_in = cv2.distanceTransform(m8, cv2.DIST_L2, 5)
+    return np.where(m8 > 0, 0.5 - d_in, d_out - 0.5).astype(np.float32)
+
+
+@dataclass
+class SilhouetteFrame:
+    """One view of one frame: its foreground mask and the distance-field stacks per level.
+
+    Attributes:
+        mask: (H, W) bool foreground silhouette (level 0).
+        stacks: per pyramid level (h, w, 3) float32 ``(D, Dx, Dy)``, ``D`` the signed
+            distance (level px, negative inside) to the silhouette's boundary.
+    """
+
+    mask: np.ndarray
+    stacks: list
+
+
+def silhouette_frame(mask: np.ndarray, levels: int) -> SilhouetteFrame:
+    """The distance-field pyramid of a foreground mask (see :class:`SilhouetteFrame`)."""
+    if levels == 0:
+        return SilhouetteFrame(np.asarray(mask, bool), [])
+    D = signed_distance_fast(mask)
+    if SIL_SMOOTH_SIGMA > 0:
+        D = cv2.GaussianBlur(D, (SIL_SMOOTH_TAPS, SIL_SMOOTH_TAPS), SIL_SMOOTH_SIGMA,
+                             borderType=cv2.BORDER_REPLICATE)
+    stacks = []
+    for lev in range(levels):
+        if lev > 0:
+            D = half(D) * np.float32(0.5)   # level pixels are twice as wide
+        stacks.append(gradient_stack(D))
+    return SilhouetteFrame(np.asarray(mask, bool), stacks)
+
+
+# ---------------------------------------------------------------------------
+# model points: the outline, the visible template points
+
+
+@njit(cache=True, fastmath=True, nogil=True)
+def _outline_kernel(labels, depth, stride, fx, fy, cx, cy, T_part_cam, active, out_p, out_uv, part_start):
+    """Model outline pixels (foreground with a background grid neighbour) -> points on their parts."""
+    H, W = labels.shape
+    P = T_part_cam.shape[0]
+    off = stride // 2
+    counts = np.zeros(P + 1, np.int64)
+    for sweep in range(2):
+        if sweep == 1:
+            for j in range(P):
+                counts[j + 1] += counts[j]
+            for j in range(P + 1):
+                part_start[j] = counts[j]
+            fill = counts[:P].copy()
+        for v in range(off, H, stride):
+            for u in range(off, W, stride):
+                lab = labels[v, u]
+                if lab == 0 or lab > P:
+                    continue
+                j = lab - 1
+                z = depth[v, u]
+                if not active[j] or z <= 0.0:
+                    continue
+                edge = (u - stride < 0 or u + stride >= W or v - stride < 0 or v + stride >= H)
+                if not edge:
+                    edge = (labels[v, u - stride] == 0 or labels[v, u + stride] == 0
+                            or labels[v - stride, u] == 0 or labels[v + stride, u] == 0)
+                if not edge:
+                    continue
+                if sweep == 0:
+                    counts[lab] += 1
+                    continue
+                k = fill[j]
+                fill[j] += 1
+                x = (u - cx) / fx * z
+                y = (v - cy) / fy * z
+                for a in range(3):
+                    out_p[k, a] = (T_part_cam[j, a, 0] * x + T_part_cam[j, a, 1] * y + T_part_cam[j, a, 2] * z
+                                   + T_part_cam[j, a, 3])
+                out_uv[k, 0] = u
+                out_uv[k, 1] = v
+    return counts[P]
+
+
+def outline_points(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+                   T_world_part: np.ndarray, active: np.ndarray, stride: int = 1) -> eq.PointSet:
+    """The model's outline in one view as points fixed on their parts.
+
+    Args:
+        labels, depth: the view's render at ``T_world_part`` (level 0).
+        K: (3, 3) pinhole intrinsics of the render.
+        T_world_cam: (4, 4).
+        T_world_part: (P, 4, 4) the render's pose.
+        active: (P,) bool parts with columns.
+        stride: sample every ``stride``-th pixel (the outline of the subsampled image).
+
+    Returns:
+        :class:`~mvtrack.equations.PointSet` (``ref`` 0, ``weight`` 1, ``uv_ref`` level-0 pixels).
+    """
+    P = T_world_part.shape[0]
+    H, W = labels.shape
+    cap = ((W + stride - 1) // stride) * ((H + stride - 1) // stride)
+    T_part_cam = np.linalg.inv(T_world_part) @ T_world_cam
+    p = np.empty((cap, 3))
+    uv = np.empty((cap, 2))
+    starts = np.zeros(P + 1, np.int64)
+    n = _outline_kernel(np.ascontiguousarray(labels), depth, int(stride), float(K[0, 0]), float(K[1, 1]),
+                        float(K[0, 2]), float(K[1, 2]), np.ascontiguousarray(T_part_cam[:, :3, :]),
+                        np.ascontiguousarray(active), p, uv, starts)
+    # an outline pixel's centre lies half a (level-0) pixel inside the true outline on average: its
+    # target distance is -0.5 px (the signed distance of the mask's own border pixels)
+    return eq.PointSet(p[:n], np.full(n, -OUTLINE_INSET_PX), np.ones(n), starts, uv[:n])
+
+
+@njit(cache=True, fastmath=True, nogil=True)
+def _visible_kernel(p_part, ref, wst, part_start, T_cam_part, fx, fy, cx, cy, labels, depth, tol,
+                    out_p, out_ref, out_w, out_start):
+    H, W = labels.shape
+    P = part_start.shape[0] - 1
+    n = 0
+    for j in range(P):
+        out_start[j] = n
+        for k in range(part_start[j], part_start[j + 1]):
+            x = T_cam_part[j, 0, 0] * p_part[k, 0] + T_cam_part[j, 0, 1] * p_part[k, 1] + T_cam_part[j, 0, 2] * p_part[k, 2] + T_cam_part[j, 0, 3]
+            y = T_cam_part[j, 1, 0] * p_part[k, 0] + T_cam_part[j, 1, 1] * p_part[k, 1] + T_cam_part[j, 1, 2] * p_part[k, 2] + T_cam_part[j, 1, 3]
+            z = T_cam_part[j, 2, 0] * p_part[k, 0] + T_cam_part[j, 2, 1] * p_part[k, 1] + T_cam_part[j, 2, 2] * p_part[k, 2] + T_cam_part[j, 2, 3]
+            if z <= 1e-3:
+                continue
+            u = int(fx * x / z + cx + 0.5)
+            v = int(fy * y / z + cy + 0.5)
+            if u < 0 or u >= W or v < 0 or v >= H:
+                continue
+            if labels[v, u] != j + 1 or abs(depth[v, u] - z) > tol:
+                continue
+            out_p[n, 0] = p_part[k, 0]
+            out_p[n, 1] = p_part[k, 1]
+            out_p[n, 2] = p_part[k, 2]
+            out_ref[n] = ref[k]
+            out_w[n] = wst[k]
+            n += 1
+    out_start[P] = n
+    return n
+
+
+def visible_points(pts: eq.PointSet, labels: np.ndarray, depth: np.ndarray, K: np.ndarray,
+                   T_cam_world: np.ndarray, T_world_part: np.ndarray, tol: float = TEMPLATE_DEPTH_TOL) -> eq.PointSet:
+    """The points of ``pts`` that the render (labels, depth at ``T_world_part``) shows: their part at their depth."""
+    n0 = pts.n
+    T_cam_part = T_cam_world[None] @ T_world_part
+    out_p = np.empty((n0, 3))
+    out_ref = np.empty(n0)
+    out_w = np.empty(n0)
+    starts = np.zeros(len(pts.part_start), np.int64)
+    n = _visible_kernel(pts.p_part, pts.ref, pts.weight, pts.part_start,
+                        np.ascontiguousarray(T_cam_part[:, :3, :]), float(K[0, 0]), float(K[1, 1]),
+                        float(K[0, 2]), float(K[1, 2]), labels, depth, float(tol), out_p, out_ref, out_w, starts)
+    return eq.PointSet(out_p[:n], out_ref[:n], out_w[:n], starts, np.zeros((n, 2)))
+
+
+# ---------------------------------------------------------------------------
+# the terms in the tracker's system
+
+
+def _trans_info(ne: eq.NormalEquations) -> float:
+    """Weighted mean translational information per equation: sum_j tr(M_j[:3,:3]) / sum of weights."""
+    wsum = ne.stats[eq.STAT_WSUM]
+    if wsum <= 0:
+        return 0.0
+    M = ne.M
+    return float((M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2]).sum() / wsum)
+
+
+@dataclass
+class TermStats:
+    """Per-frame report of one term at the final pose (level 0)."""
+
+    n: int = 0
+    rms: float = float("nan")
+
+    def extra(self) -> dict:
+        return {"n": self.n, "rms": round(self.rms, 4) if np.isfinite(self.rms) else None}
+
+
+class Anchors:
+    """The absolute terms of one :class:`~mvtrack.tracker.Tracker` (see the module docstring).
+
+    Args:
+        cameras: the tracker's pinhole (undistorted) cameras.
+        levels: the tracker's pyramid levels.
+        n_parts: parts of the body.
+        active: (P,) bool parts with columns.
+        silhouette_weight: > 0 enables the silhouette term (information of an outline point
+            relative to an average flow point).
+        template_weight: > 0 enables the template term (weight of a template point relative
+            to a flow point).
+        foreground: per view :class:`ForegroundModel` (needed by the silhouette term;
+            views undistorted like the tracker's).
+        template_photometric: > 0: per-part, per-view brightness gain/offset of the template
+            comparison, damped by this fraction (see :func:`mvtrack.equations.accumulate`).
+        masks: compute the foreground masks even without the silhouette term (key frames).
+    """
+
+    def __init__(self, cameras, levels: int, n_parts: int, active: np.ndarray, silhouette_weight: float = 0.0,
+                 template_weight: float = 0.0, foreground: Sequence[ForegroundModel] | None = None,
+                 template_photometric: float = 0.0, masks: bool = False):
+        self.cameras = list(cameras)
+        self.levels = levels
+        self.P = n_parts
+        self.active = np.ascontiguousarray(active)
+        self.sil_w = float(silhouette_weight) if foreground is not None else 0.0
+        self.tmpl_w = float(template_weight)
+        self.tmpl_photo = float(template_photometric)
+        self.foreground = list(foreground) if foreground is not None else None
+        self.masks_on = foreground is not None and (self.sil_w > 0 or masks)
+        self._register = True
+        self.times = {"silhouette": 0.0, "template": 0.0}
+        if silhouette_weight > 0 and foreground is None:
+            log.info("track: no background model, the silhouette term is off")
+        self.T_cam_world = [c.T_cam_world for c in self.cameras]
+        self.T_world_cam = [c.T_world_cam for c in self.cameras]
+        from .imageops import level_camera
+
+        self.level_K = [[level_camera(c, lev).K for lev in range(levels)] for c in self.cameras]
+        self.ne_sil = eq.NormalEquations(n_parts, 1)
+        self.ne_tmpl = eq.NormalEquations(n_parts, 1)
+        self.frames: list = [None, None]   # [reference, next] per-frame data (SilhouetteFrame lists)
+        self.sil_pts: list = []            # per view, per level outline PointSets (this frame)
+        self.templates: list | None = None  # per view, per level registered template PointSets
+        self.tmpl_pts: list = []           # per view, per level visible template PointSets (this frame)
+        self.template_frame: int | None = None
+        self._resid: dict = {}
+        self.tmpl_c = [TEMPLATE_ROBUST_K * 10.0] * levels
+        self.skip: dict = {}
+        self.last = {"silhouette": TermStats(), "template": TermStats()}
+
+    @property
+    def silhouette_on(self) -> bool:
+        return self.sil_w > 0
+
+    @property
+    def template_on(self) -> bool:
+        return self.tmpl_w > 0
+
+    @property
+    def needs_colour(self) -> bool:
+        return self.masks_on
+
+    def request_templates(self) -> None:
+        """Register the templates again at the next :meth:`begin` (from its reference frame)."""
+        self._register = True
+
+    def take_times(self) -> dict:
+        """ms spent in each term since the last call (then reset)."""
+        out = {k: 1e3 * v for k, v in self.times.items() if (k == "silhouette" and self.silhouette_on)
+               or (k == "template" and self.template_on)}
+        for k in self.times:
+            self.times[k] = 0.0
+        return out
+
+    # ---- per frame data ------------------------------------------------------------
+    def prepare(self, colour_views) -> list | None:
+        """Undistorted BGR views -> per view :class:`SilhouetteFrame` (thread-safe)."""
+        if not self.masks_on:
+            return None
+        out = []
+        for fg, view in zip(self.foreground, colour_views):
+            if view.ndim == 2:   # a grey view: no colour model
+                view = np.repeat(view[:, :, None], 3, axis=2)
+            out.append(silhouette_frame(fg.mask(view), self.levels if self.silhouette_on else 0))
+        return out
+
+    def load(self, data) -> None:
+        self.frames[1] = data
+
+    def advance(self) -> None:
+        self.frames[0], self.frames[1] = self.frames[1], None
+
+    @property
+    def next_frame(self):
+        return self.frames[1]
+
+    @property
+    def ref_frame(self):
+        return self.frames[0]
+
+    # ---- templates ------------------------------------------------------------------
+    def register_templates(self, T_world_part: np.ndarray, renders, ref_images, frame: int | None = None) -> None:
+        """Register each part's appearance: model points of every view and level with their grey levels.
+
+        Args:
+            T_world_part: (P, 4, 4) the pose of ``renders``.
+            renders: per view (labels, depth) at that pose.
+            ref_images: per view :class:`~mvtrack.tracker.ViewImages` of the same frame.
+        """
+        if not self.template_on:
+            return
+        out = []
+        for vi, (labels, depth) in enumerate(renders):
+            cam = self.cameras[vi]
+            per = []
+            for lev in range(self.levels):
+                s = 2**lev
+                pts = eq.extract_points(labels, depth, cam.K, self.T_world_cam[vi], T_world_part, self.active,
+                                        ref_images[vi].stacks[lev][:, :, 0], s * TEMPLATE_STRIDE,
+                                        TEMPLATE_BOUNDARY_WEIGHT)
+                # extract_points samples at pixel centres of stride s*TEMPLATE_STRIDE; its ref is read at
+                # the level of that stride's pixel size: re-read at this level's pixel positions
+                ref = _sample_level(ref_images[vi].stacks[lev][:, :, 0], pts, cam.K, self.level_K[vi][lev],
+                                    T_world_part, self.T_cam_world[vi])
+                per.append(eq.PointSet(pts.p_part.copy(), ref, pts.weight.copy(), pts.part_start.copy(),
+                                       pts.uv_ref.copy()))
+            out.append(per)
+        self.templates = out
+        self.template_frame = frame
+
+    # ---- the frame solve ------------------------------------------------------------
+    def begin(self, T_ref: np.ndarray, renders, skip=None, ref_images=None) -> None:
+        """Model points of this frame pair from the renders at the reference pose.
+
+        ``ref_images``: the reference frame's :class:`~mvtrack.tracker.ViewImages`, from which
+        the templates are registered when due (the first frame, then on request).
+        """
+        t0 = time.perf_counter()
+        self.skip = dict(skip or {})
+        if self.template_on and self._register and ref_images is not None:
+            self.register_templates(T_ref, renders, ref_images)
+            self._register = False
+        self.reset_scales()
+        self.sil_pts = []
+        if self.silhouette_on and self.next_frame is not None:
+            for vi, (labels, depth) in enumerate(renders):
+                cam = self.cameras[vi]
+                self.sil_pts.append([outline_points(labels, depth, cam.K, self.T_world_cam[vi], T_ref, self.active,
+                                                    2**lev * SIL_STRIDE) for lev in range(self.levels)])
+        self.tmpl_pts = []
+        if self.template_on and self.templates is not None:
+            for vi, (labels, depth) in enumerate(renders):
+                cam = self.cameras[vi]
+                self.tmpl_pts.append([visible_points(self.templates[vi][lev], labels, depth, cam.K,
+                                                     self.T_cam_world[vi], T_ref) for lev in range(self.levels)])
+        for name in self.last:
+            self.last[name] = TermStats()
+        dt = time.perf_counter() - t0
+        self.times["template" if self.template_on else "silhouette"] += dt
+
+    def _buf(self, key, n):
+        b = self._resid.get(key)
+        if b is None or len(b) < n:
+            b = np.empty(max(n, 16))
+            self._resid[key] = b
+        return b
+
+    def add(self, ne: eq.NormalEquations, lev: int, T: np.ndarray, next_images, do_matrix: bool = True) -> None:
+        """Add this level's absolute rows at the estimate ``T`` into ``ne`` (after the flow pass)."""
+        if self.sil_pts:
+            t0 = time.perf_counter()
+            self._add_silhouette(ne, lev, T, do_matrix)
+            self.times["silhouette"] += time.perf_counter() - t0
+        if self.tmpl_pts:
+            t0 = time.perf_counter()
+            self._add_template(ne, lev, T, next_images, do_matrix)
+            self.times["template"] += time.perf_counter() - t0
+
+    def _add_silhouette(self, ne, lev, T, do_matrix):
+        ns = self.ne_sil
+        ns.reset()
+        stacks = self.next_frame
+        for vi, per in enumerate(self.sil_pts):
+            if vi in self.skip:
+                continue
+            pts = per[lev]
+            if pts.n == 0:
+                continue
+            pts.ref[:] = -OUTLINE_INSET_PX / 2**lev   # level pixels
+            eq.accumulate(ns, pts, T, self.T_cam_world[vi], self.level_K[vi][lev], stacks[vi].stacks[lev],
+                          eq.ROBUST_HUBER, SIL_HUBER_PX, self._buf(("s", vi), pts.n), do_matrix)
+        n = int(ns.stats[eq.STAT_VALID])
+        self.last["silhouette"] = TermStats(n, ns.rms)
+        if not do_matrix or n == 0:
+            return
+        info_sil = _trans_info(ns)
+        info_flow = _trans_info(ne)
+        ratio = info_flow / info_sil if info_flow > 0 and info_sil > 0 else FALLBACK_INFO_RATIO
+        w = self.sil_w * ratio
+        ne.M += w * ns.M
+        ne.v += w * ns.v
+        ne.cost_extra += w * float(ns.stats[eq.STAT_WSSR])
+
+    def _add_template(self, ne, lev, T, next_images, do_matrix):
+        nt = self.ne_tmpl
+        nt.reset()
+        for vi, per in enumerate(self.tmpl_pts):
+            if vi in self.skip:
+                continue
+            pts = per[lev]
+            if pts.n == 0:
+                continue
+            eq.accumulate(nt, pts, T, self.T_cam_world[vi], self.level_K[vi][lev], next_images[vi].stacks[lev],
+                          eq.ROBUST_HUBER, self.tmpl_c[lev], self._buf(("t", vi), pts.n), do_matrix,
+                          self.tmpl_photo)
+        n = int(nt.stats[eq.STAT_VALID])
+        self.last["template"] = TermStats(n, nt.rms)
+        # robust scale for the next pass at this level (and the finer ones)
+        r = [self._resid[("t", vi)][:per[lev].n] for vi, per in enumerate(self.tmpl_pts)
+             if vi not in self.skip and per[lev].n]
+        if r:
+            r = np.abs(np.concatenate(r))
+            r = r[np.isfinite(r)]
+            if r.size:
+                c = TEMPLATE_ROBUST_K * max(MAD_TO_SIGMA * float(np.median(r)), TEMPLATE_MIN_SIGMA)
+                for k in range(lev + 1):
+                    self.tmpl_c[k] = c
+        if not do_matrix or n == 0:
+            return
+        w = self.tmpl_w
+        ne.M += w * nt.M
+        ne.v += w * nt.v
+        ne.cost_extra += w * float(nt.stats[eq.STAT_WSSR])
+
+    def reset_scales(self) -> None:
+        """Start a frame: the template's robust scale comes from a residual pass."""
+        self.tmpl_c = [TEMPLATE_ROBUST_K * 1e3] * self.levels
+
+    def final_stats(self, T: np.ndarray, next_images) -> dict:
+        """Residuals of the terms at the final pose (level 0) for the frame's report."""
+        dummy = eq.NormalEquations(self.P, 1)
+        if self.sil_pts:
+            self._add_silhouette(dummy, 0, T, False)
+        if self.tmpl_pts:
+            self._add_template(dummy, 0, T, next_images, False)
+        return {k: v.extra() for k, v in self.last.items()
+                if (k == "silhouette" and self.sil_pts) or (k == "template" and self.tmpl_pts)}
+
+
+def _sample_level(img: np.ndarray, pts: eq.PointSet, K0, K_lev, T_world_part, T_cam_world) -> np.ndarray:
+    """Grey level of ``img`` (a pyramid level) at the projections of ``pts`` (bilinear)."""
+    from .imageops import bilinear
+
+    if pts.n == 0:
+        return np.zeros(0)
+    part = pts.part
+    p_w = np.einsum("nij,nj->ni", T_world_part[part, :3, :3], pts.p_part) + T_world_part[part, :3, 3]
+    p_c = p_w @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    u = K_lev[0, 0] * p_c[:, 0] / p_c[:, 2] + K_lev[0, 2]
+    v = K_lev[1, 1] * p_c[:, 1] / p_c[:, 2] + K_lev[1, 2]
+    return bilinear(img, u, v)
+
+
+# ---------------------------------------------------------------------------
+# background models for the tracker
+
+
+def foreground_models(backgrounds: Sequence[Background], undistorters=None,
+                      options: SilhouetteOptions = SilhouetteOptions()) -> list[ForegroundModel]:
+    """Per view :class:`ForegroundModel` of backgrounds as recorded (undistorted like the tracker's views)."""
+    out = []
+    for i, bg in enumerate(backgrounds):
+        if undistorters is not None and not undistorters[i].identity:
+            und = undistorters[i]
+            mean = und(np.ascontiguousarray(bg.mean, np.float32))
+            sigma = None if bg.sigma is None else und(np.ascontiguousarray(bg.sigma, np.float32))
+            bg = Background(mean, sigma)
+        out.append(ForegroundModel(bg, options))
+    return out
+
+
+def backgrounds_from_video(rig, paths, n_samples: int | None = None, max_scan: int = 300) -> list[Background]:
+    """Per camera temporal-median background of frames sampled evenly across the video(s).
+
+    Args:
+        rig: the rig (camera order of the views).
+        paths: the video file(s) (a background clip or the recording itself).
+        n_samples: frames sampled (default :data:`mvtrack.silhouette.MEDIAN_SAMPLES`).
+        max_scan: frames read when the length is unknown.
+    """
+    from .silhouette import MEDIAN_SAMPLES, background_from_frames, sample_indices
+    from .video import open_video
+
+    k = MEDIAN_SAMPLES if n_samples is None else n_samples
+    src = open_video(rig, paths)
+    n = src.n_frames
+    frames = []
+    if n is None:
+        for i, views in enumerate(src):
+            frames.append(views)
+            if i + 1 >= max_scan:
+                break
+        src.close()
+        frames = [frames[i] for i in sample_indices(len(frames), k)]
+    else:
+        src.close()
+        wanted = set(sample_indices(n, k))
+        with open_video(rig, paths) as src:
+            for i, views in src.frames():
+                if i in wanted:
+                    frames.append(views)
+                if i >= max(wanted):
+                    break
+    return [background_from_frames([f[c] for f in frames]) for c in range(len(rig.cameras))]

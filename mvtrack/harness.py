@@ -1,0 +1,341 @@
+"""Drift harness (issue 10): joint error against frame number, with and without each term.
+
+Simulated recordings (:func:`mvtrack.simulate.simulate`: 4 cameras of 320x240,
+textured subject, textured room, motion blur, sensor noise) of fast motions
+and long concatenated sequences are tracked with several
+:class:`~mvtrack.tracker.TrackOptions` configurations; each frame's mean joint
+error against the truth gives one curve per configuration, plotted into one
+PNG (matplotlib Agg).
+
+The background model of each view comes from a short clip of the empty scene
+(:func:`write_background_clip`, what a user records before the subject walks
+in), or from the temporal median of the video itself (``background="median"``).
+Nothing of the truth reaches the tracker: it gets the rig, the body, the
+first frame's pose, the video and the background clip, like ``mvtrack track``.
+
+Rerun the README plot::
+
+    python -m mvtrack.harness --out docs/drift.png          (or: make drift)
+
+Generated recordings go to ``--data`` (default ``/tmp/mvtrack-drift``), reused
+when their settings match.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+#: Default folder of the generated recordings (outside the repository).
+DEFAULT_DATA = "/tmp/mvtrack-drift"
+#: Frames of the empty scene in a background clip.
+BACKGROUND_FRAMES = 5
+#: Motion blur sub-frames and sensor noise of the recordings.
+BLUR = 3
+NOISE = 2.0
+#: Loss threshold on the mean joint error (m), as ``mvtrack evaluate``.
+LOSS_M = 0.1
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One simulated recording."""
+
+    name: str
+    motion: str
+    fps: float
+    frames: int | None = None
+    seed: int = 1
+    codec: str = "ffv1"
+
+    def sim_options(self):
+        from .simulate import SimOptions
+
+        return SimOptions(motion=self.motion, n_frames=self.frames, fps=self.fps, seed=self.seed, blur=BLUR,
+                          noise=NOISE, calibration="none", codec=self.codec)
+
+
+#: The fast motions of the issue (kicks, punches, spins at 60-120 frames/s).
+FAST = (Scenario("punch60", "punch", 60.0), Scenario("kick60", "kick", 60.0), Scenario("spin120", "spin", 120.0),
+        Scenario("kick120", "kick", 120.0))
+#: The long sequence (concatenated built-in clips, fast ones included), 4 cameras.
+LONG = Scenario("long3000", "long", 60.0, 3000, seed=3)
+
+
+def configurations(defaults=None) -> dict:
+    """The compared settings: the paper's plain increments, the tracker with all new terms off,
+    each term alone, and the defaults."""
+    from .tracker import TrackOptions
+
+    d = TrackOptions() if defaults is None else defaults
+    off = replace(d, silhouette=False, template=False, refit=False)
+    return {
+        "paper (1 solve/frame)": replace(off, iterations=1, levels=1, robust="none", predict=False,
+                                         joint_limits=False),
+        "terms off": off,
+        "+silhouette": replace(off, silhouette=True),
+        "+template": replace(off, template=True),
+        "+refit": replace(off, refit=True),
+        "defaults": d,
+    }
+
+
+# ---------------------------------------------------------------------------
+# data
+
+
+def _settings_key(sc: Scenario) -> dict:
+    d = asdict(sc)
+    d.update(blur=BLUR, noise=NOISE)
+    return d
+
+
+def ensure_recording(sc: Scenario, root: str = DEFAULT_DATA) -> str:
+    """Simulate ``sc`` into ``root/<name>`` unless an identical one is there; returns the folder."""
+    from .simulate import simulate
+
+    out = os.path.join(root, sc.name)
+    stamp = os.path.join(out, "harness.json")
+    key = _settings_key(sc)
+    if os.path.exists(stamp):
+        with open(stamp) as f:
+            if json.load(f) == key and os.path.exists(os.path.join(out, "background.avi")):
+                return out
+    t0 = time.perf_counter()
+    simulate(out, sc.sim_options())
+    write_background_clip(out, sc.sim_options())
+    with open(stamp, "w") as f:
+        json.dump(key, f)
+    log.info("simulated %s in %.0f s", sc.name, time.perf_counter() - t0)
+    return out
+
+
+def write_background_clip(out_dir: str, opts) -> str:
+    """``background.avi``: the recording's empty room (same seed, same cameras, its own noise).
+
+    The room of :func:`mvtrack.simulate.simulate` is drawn from the second of its seed's four
+    streams; the clip is made the same way without the subject.
+    """
+    import cv2
+
+    from .body import load_default_body
+    from .rig import load_rig
+    from .simulate import Scene, to_uint8
+    from .video import VideoSink
+
+    rig = load_rig(os.path.join(out_dir, "rig.yaml"))
+    ss = np.random.SeedSequence(int(opts.seed))
+    _, rng_look, _, _ = (np.random.default_rng(s) for s in ss.spawn(4))
+    scene = Scene(load_default_body(), rig.cameras, opts.appearance, rng_look, backend=opts.backend)
+    rng = np.random.default_rng([int(opts.seed), 77])
+    path = os.path.join(out_dir, "background.avi")
+    with VideoSink(rig, [path], codec=opts.codec) as sink:
+        for _ in range(BACKGROUND_FRAMES):
+            views = []
+            for i in range(len(rig.cameras)):
+                img = np.asarray(scene.backgrounds[i], np.float32)
+                if scene.maps[i] is not None:
+                    mx, my = scene.maps[i]
+                    img = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                views.append(to_uint8(img, opts.noise, rng))
+            sink.write(views)
+    return path
+
+
+@dataclass
+class Recording:
+    """A recording loaded for tracking (frames decoded once, in memory)."""
+
+    folder: str
+    rig: object
+    body: object
+    frames: list
+    truth: list
+    init_T: np.ndarray
+    backgrounds: dict = field(default_factory=dict)
+
+
+def load_recording(folder: str, max_frames: int | None = None) -> Recording:
+    from .body import load_body
+    from .posefile import PoseReader
+    from .rig import load_rig
+    from .video import open_video
+
+    rig = load_rig(os.path.join(folder, "rig.yaml"))
+    body = load_body(os.path.join(folder, "body.yaml"))
+    with open_video(rig, [os.path.join(folder, "video.avi")], max_frames=max_frames) as src:
+        frames = list(src)
+    truth = list(PoseReader(os.path.join(folder, "truth.jsonl")))[: len(frames)]
+    init = next(iter(PoseReader(os.path.join(folder, "init.jsonl"))))
+    return Recording(folder, rig, body, frames, truth, init.T_array(body))
+
+
+def backgrounds(rec: Recording, kind: str = "clip"):
+    """Per camera background model: ``clip`` (background.avi) or ``median`` (the video's temporal median)."""
+    from .anchors import backgrounds_from_video
+
+    if kind not in rec.backgrounds:
+        if kind == "clip":
+            path = os.path.join(rec.folder, "background.avi")
+        elif kind == "median":
+            path = os.path.join(rec.folder, "video.avi")
+        else:
+            raise ValueError(f"background: clip or median, got {kind!r}")
+        rec.backgrounds[kind] = backgrounds_from_video(rec.rig, [path])
+    return rec.backgrounds[kind]
+
+
+class _ListSink:
+    def __init__(self):
+        self.frames = []
+
+    def write(self, f):
+        self.frames.append(f)
+
+
+@dataclass
+class Run:
+    """One tracked configuration: per-frame errors and the run's numbers."""
+
+    name: str
+    frames: np.ndarray        # frame indices
+    joint_mean_mm: np.ndarray  # per frame
+    joint_max_mm: np.ndarray
+    status: list
+    seconds: float
+    fps: float
+    mean_timings: dict
+
+    def summary(self, last: int | None = None) -> dict:
+        jm = self.joint_mean_mm
+        lost = np.flatnonzero(~(jm <= 1e3 * LOSS_M))
+        out = {"frames": int(len(jm)), "mean_mm": float(np.mean(jm)), "worst_frame_mm": float(np.max(jm)),
+               "max_joint_mm": float(np.max(self.joint_max_mm)),
+               "frames_to_loss": int(lost[0]) if lost.size else None,
+               "frames_over_100mm": int(lost.size),
+               "not_ok": int(sum(s != "ok" for s in self.status)), "fps": round(self.fps, 1)}
+        if last:
+            out[f"mean_last{last}_mm"] = float(np.mean(jm[-last:]))
+        return out
+
+
+def run(rec: Recording, options, name: str = "", background: str = "clip", frames: int | None = None) -> Run:
+    """Track the recording with ``options``; per-frame errors against its truth."""
+    from .evaluate import evaluate
+    from .tracker import track
+
+    vid = rec.frames if frames is None else rec.frames[:frames]
+    bgs = backgrounds(rec, background) if (options.silhouette or options.refit) else None
+    sink = _ListSink()
+    summ = track(rec.rig, rec.body, vid, rec.init_T, options, sink, backgrounds=bgs)
+    ev = evaluate(rec.body, sink.frames, rec.truth[: len(vid)])
+    return Run(name, np.array([f.frame for f in ev.frames]), np.array([f.joint_mean_mm for f in ev.frames]),
+               np.array([f.joint_max_mm for f in ev.frames]), [f.status for f in ev.frames], summ.seconds,
+               summ.fps, summ.mean_timings)
+
+
+# ---------------------------------------------------------------------------
+# the plot
+
+
+def plot(panels: list[tuple[str, list[Run]]], path: str, title: str = "") -> None:
+    """One panel per recording: mean joint error (mm, log scale) against the frame, one curve per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(panels)
+    fig, axes = plt.subplots(n, 1, figsize=(10, 2.6 * n + 0.6), squeeze=False)
+    for ax, (label, runs) in zip(axes[:, 0], panels):
+        for r in runs:
+            s = r.summary()
+            ax.plot(r.frames, np.maximum(r.joint_mean_mm, 0.5), lw=1.0,
+                    label=f"{r.name}: mean {s['mean_mm']:.0f} mm, worst {s['worst_frame_mm']:.0f} mm")
+        ax.axhline(1e3 * LOSS_M, color="k", ls=":", lw=0.8)
+        ax.set_yscale("log")
+        ax.set_ylabel("mean joint error (mm)")
+        ax.set_title(label, fontsize=10)
+        ax.legend(fontsize=7, loc="upper left", ncol=2)
+        ax.grid(alpha=0.3, which="both")
+    axes[-1, 0].set_xlabel("frame")
+    if title:
+        fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def format_table(rows: list[tuple[str, str, dict]]) -> str:
+    keys = ["frames", "mean_mm", "worst_frame_mm", "max_joint_mm", "frames_to_loss", "frames_over_100mm",
+            "not_ok", "fps"]
+    extra = sorted({k for _, _, s in rows for k in s if k.startswith("mean_last")})
+    keys += extra
+    head = "| recording | configuration | " + " | ".join(keys) + " |"
+    lines = [head, "|" + "---|" * (len(keys) + 2)]
+    for rec, cfg, s in rows:
+        vals = []
+        for k in keys:
+            v = s.get(k)
+            vals.append("-" if v is None else (f"{v:.1f}" if isinstance(v, float) else str(v)))
+        lines.append(f"| {rec} | {cfg} | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m mvtrack.harness", description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default="docs/drift.png", help="PNG to write")
+    ap.add_argument("--data", default=DEFAULT_DATA, help="folder of the generated recordings")
+    ap.add_argument("--scenarios", default="fast,long", help="fast, long, or names (punch60,kick60,...)")
+    ap.add_argument("--configs", default=None, help="comma-separated configuration names (default: all)")
+    ap.add_argument("--long-frames", type=int, default=LONG.frames, help="frames of the long sequence")
+    ap.add_argument("--frames", type=int, default=None, help="track at most this many frames of each")
+    ap.add_argument("--json", default=None, help="also write the summaries as JSON here")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    chosen = []
+    for tok in args.scenarios.split(","):
+        if tok == "fast":
+            chosen += list(FAST)
+        elif tok == "long":
+            chosen.append(replace(LONG, frames=args.long_frames))
+        else:
+            chosen += [s for s in FAST + (LONG,) if s.name == tok]
+    cfgs = configurations()
+    if args.configs:
+        want = [c.strip() for c in args.configs.split(",")]
+        cfgs = {k: v for k, v in cfgs.items() if k in want}
+    panels, rows = [], []
+    for sc in chosen:
+        folder = ensure_recording(sc, args.data)
+        rec = load_recording(folder, args.frames)
+        runs = []
+        for name, opt in cfgs.items():
+            r = run(rec, opt, name)
+            s = r.summary(500 if len(r.frames) >= 1500 else None)
+            log.info("%s / %s: %s", sc.name, name, s)
+            runs.append(r)
+            rows.append((sc.name, name, s))
+        panels.append((f"{sc.name}: {sc.motion} at {sc.fps:g} frames/s, 4 views 320x240", runs))
+    plot(panels, args.out, "mvtrack: mean joint error per frame (simulated, against truth)")
+    table = format_table(rows)
+    print(table)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump([{"recording": a, "configuration": b, **c} for a, b, c in rows], f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
