@@ -12,11 +12,11 @@ mkdir -p "$O"
 
 echo "== 1. calibrate the four cameras from the chessboard recording" >&2
 $MV calibrate "$S/rig_uncalibrated.yaml" "$S/calib.avi" --target "$S/target.yaml" \
-    -o "$O/rig.yaml" --overlays "$O/calib_overlays"
+    --floor --reference-frame 0 -o "$O/rig.yaml" --overlays "$O/calib_overlays"
 
 echo "== 2. fit the body to frame 0 from a rough guess (standing, position and heading only)" >&2
 $MV fit-init "$O/rig.yaml" "$S/video.avi" --body configs/body_default.yaml \
-    --guess "$S/guess.yaml" -o "$O/init.jsonl" --overlays "$O/fit_overlays"
+    --guess "$S/guess.yaml" --background "$S/background.avi" -o "$O/init.jsonl" --overlays "$O/fit_overlays"
 
 echo "== 3. track every frame" >&2
 $MV track "$O/rig.yaml" "$S/video.avi" --body configs/body_default.yaml \
