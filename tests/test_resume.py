@@ -195,9 +195,9 @@ def test_resume_keeps_the_loss_state(tmp_path):
     rows = lines_of(whole)
     assert all(r["status"] == "ok" for r in rows[:10])
     assert all(r["status"] != "ok" for r in rows[10:])
-    assert all("after_loss" in r["flags"] for r in rows[10:] if r["status"] == "lost"
-               and not {"residual_high", "few_equations"} & set(r["flags"]))
-    assert sum("after_loss" in r["flags"] for r in rows) >= 5
+    assert all("after_loss" in r.get("flags", []) for r in rows[10:] if r["status"] == "lost"
+               and not {"residual_high", "few_equations"} & set(r.get("flags", [])))
+    assert sum("after_loss" in r.get("flags", []) for r in rows) >= 5
     part.write_text("".join(open(whole, encoding="utf-8").read().splitlines(keepends=True)[:15]))
     assert load_state(part, _body(), 0).lost
     assert runner.invoke(main, ["-q", *track_args(cap, part, "--resume")]).exit_code == 0
