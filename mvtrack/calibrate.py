@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Sequence
+from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -168,11 +168,14 @@ class CameraReport:
     rms_before_px: float | None = None
 
     def to_dict(self) -> dict:
+        def num(v):
+            return None if v is None or not np.isfinite(v) else float(v)
+
         return {"camera": self.name, "frames_used": self.frames_used, "points": self.points,
-                "rms_px": self.rms_px, "max_px": self.max_px, "fx": self.fx, "fy": self.fy,
+                "rms_px": num(self.rms_px), "max_px": num(self.max_px), "fx": self.fx, "fy": self.fy,
                 "centre": list(self.centre),
                 "origin_px": None if self.origin_px is None else list(self.origin_px),
-                "rms_before_px": self.rms_before_px}
+                "rms_before_px": num(self.rms_before_px)}
 
 
 @dataclass
@@ -366,7 +369,6 @@ class _BoardDiagnostics:
     """Hints collected while detecting, for a helpful error when nothing is found."""
 
     marker_ids_seen: set = field(default_factory=set)
-    other_sizes: dict = field(default_factory=dict)
 
 
 def detect_board(image: np.ndarray, target: ChessboardTarget | CharucoTarget,
@@ -1632,22 +1634,6 @@ def _dlt(X: np.ndarray, x: np.ndarray) -> np.ndarray:
         A.append(np.concatenate([np.zeros(4), Xh, -v * Xh]))
     P = np.linalg.svd(np.array(A))[2][-1].reshape(3, 4)
     return np.linalg.inv(Tx) @ P @ TX
-
-
-def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(3, 4) -> K (3, 3) with positive diagonal, T_cam_obj (4, 4) (RQ decomposition)."""
-    from scipy.linalg import rq
-
-    M = P[:, :3]
-    if np.linalg.det(M) < 0:
-        P = -P
-        M = -M
-    K, R = rq(M)
-    S = np.diag(np.sign(np.diag(K)))
-    K, R = K @ S, S @ R
-    t = np.linalg.solve(K, P[:, 3])
-    K = K / K[2, 2]
-    return K, make_T(R, t)
 
 
 def object_rough_guess(image: np.ndarray, target: ObjectTarget, name: str = "camera"

@@ -1,23 +1,27 @@
 """Synthetic calibration recordings: boards and objects rendered exactly into each camera.
 
-Every output pixel is split into ``supersample x supersample`` sub-pixel samples;
-each sample is undistorted exactly (Newton on OpenCV's 5-term model) into a
-ray, the ray is intersected with the target (the board plane, or the object's
-triangles and the floor), and the target's texture is looked up there. The
-samples are averaged (a box filter: anti-aliasing), a background and Gaussian
-noise are added. Corner positions in the images therefore agree with
-:func:`mvtrack.camera.project_cam` of the true corners to a few hundredths of
-a pixel, lens distortion included, which is what the calibration tests rely on.
+Every output pixel (or sub-pixel sample) is undistorted exactly (Newton on
+OpenCV's 5-term model) into a ray, the ray is intersected with the target
+(the board plane, or the object's triangles and the floor), and the target is
+looked up there; a background and Gaussian noise are added. Corner positions
+in the images therefore agree with :func:`mvtrack.camera.project_cam` of the
+true corners to a few hundredths of a pixel, lens distortion included, which
+is what the calibration tests rely on.
 
 Entry points:
 
 - :func:`board_poses` -> (n, 4, 4) ``T_world_board``: a board moved through the
-  capture volume, each pose facing one camera or a pair of neighbouring
-  cameras, optionally first lying on the floor with its frame at the world
+  capture volume, each pose facing a pair of neighbouring cameras (or one),
+  optionally first lying on the floor with its frame at the world
   origin (z down, the printed side up; see :func:`floor_board_pose`).
 - :func:`synthesize_calibration` -> iterator of per-frame view lists in rig
   camera order, (H, W, 3) uint8 BGR: what a calibration video holds.
 - :func:`render_board`, :func:`render_object`: one view.
+
+Anti-aliasing: chessboard squares and plate edges are filtered analytically
+with a Gaussian point-spread function of :data:`PSF_SIGMA` px (exact for
+locally straight edges, symmetric about every corner); ChArUco markers and
+objects are averaged over jittered sub-pixel samples.
 
 No file I/O; randomness only from the ``rng`` passed in.
 """
@@ -33,7 +37,7 @@ import numpy as np
 from .camera import Camera, distort_normalized
 from .rig import Rig
 from .rotations import exp_so3, inv_T, make_T
-from .targets import CharucoTarget, ChessboardTarget, ObjectTarget, Target
+from .targets import CharucoTarget, ObjectTarget, Target
 
 log = logging.getLogger(__name__)
 

@@ -30,7 +30,6 @@ from typing import Union
 
 import numpy as np
 
-from .errors import ConfigError
 from .schema import Node, load_yaml, parse_yaml
 
 TARGET_KINDS = ("chessboard", "charuco", "object")

@@ -310,21 +310,52 @@ def test_chessboard_cli_floor_world(chess_recording, tmp_path):
         assert img is not None and img.shape == (c.height, 2 * c.width, 3)
 
 
+@pytest.fixture(scope="module")
+def chess_detections(chess_recording):
+    rig, poses, frames, _ = chess_recording
+    col = cal.BoardCollector(rig, CHESS)
+    for k, views in enumerate(frames):
+        col.add(k, views)
+    return col
+
+
 @pytest.mark.slow
-def test_chessboard_table_and_board_world(chess_recording, tmp_path):
-    """Without --floor the world is the board frame of the reference frame (table on stdout)."""
-    rig, poses, _, (rig_in, videos, target) = chess_recording
-    out = tmp_path / "rig.yaml"
-    res = run_cli(["calibrate", rig_in, *videos, "--target", target, "-o", out, "--reference-frame", "3"])
-    assert res.exit_code == 0, res.output
-    lines = res.stdout.splitlines()
+def test_chessboard_board_world_and_table(chess_recording, chess_detections):
+    """Without --floor the world is the board frame of the reference frame."""
+    rig, poses, _, _ = chess_recording
+    res = cal.calibrate_boards(rig, chess_detections.detections, CHESS,
+                               cal.CalibrationOptions(reference_frame=3))
+    assert res.world == {"kind": "board", "frame": 3, "camera": res.world["camera"], "floor": False}
+    assert_accurate(errors_vs_truth(res.rig, rig, poses[3]), res.reports)
+    lines = cal.report_table(res).splitlines()
     assert lines[0].startswith("world: board frame in frame 3")
     assert lines[1].split()[:5] == ["camera", "frames", "points", "rms", "px"]
     assert [ln.split()[0] for ln in lines[2:6]] == rig.names
-    got = load_rig(out)
-    errs = errors_vs_truth(got, rig, poses[3])
-    reports = [{"camera": ln.split()[0], "rms_px": float(ln.split()[3])} for ln in lines[2:6]]
-    assert_accurate(errs, reports)
+    # the world origin (the board's first corner in frame 3) is where the true cameras see it
+    for rep, cam in zip(res.reports, rig.cameras):
+        if rep.origin_px is not None:
+            uv, _ = cam.project(poses[3][:3, 3][None])
+            assert np.abs(np.array(rep.origin_px) - uv[0]).max() < 0.5
+    d = res.to_dict()
+    assert json.loads(json.dumps(d)) == d
+    ov = cal.overlays(res, chess_detections.images)
+    assert set(ov) == set(rig.names)
+
+
+@pytest.mark.slow
+def test_chessboard_fixed_intrinsics(chess_recording, chess_detections):
+    """Known intrinsics (e.g. imported): only the extrinsics are solved, the intrinsics stay."""
+    rig, poses, _, _ = chess_recording
+    known = rig.with_cameras([c.replace(R_world_cam=np.eye(3), t_world_cam=np.zeros(3)) for c in rig.cameras])
+    res = cal.calibrate_boards(known, chess_detections.detections, CHESS,
+                               cal.CalibrationOptions(fix_intrinsics=True, floor=True))
+    for c, ct in zip(res.rig.cameras, rig.cameras):
+        np.testing.assert_array_equal(c.K, ct.K)
+        np.testing.assert_array_equal(c.dist, ct.dist)
+    assert_accurate(errors_vs_truth(res.rig, rig, np.eye(4)), res.reports)
+    with pytest.raises(CalibrationError, match="camera cam1: --fix-intrinsics needs K and dist"):
+        cal.calibrate_boards(bare(rig), chess_detections.detections, CHESS,
+                             cal.CalibrationOptions(fix_intrinsics=True))
 
 
 # ---- ChArUco: separate videos, partial views -----------------------------------
@@ -332,7 +363,7 @@ def test_chessboard_table_and_board_world(chess_recording, tmp_path):
 def test_charuco_separate_videos_partial_views(tmp_path):
     rig = ring(kind="separate")
     rng = np.random.default_rng(21)
-    poses = calibsim.board_poses(rig, CHARUCO, 26, rng, partial=0.2)
+    poses = calibsim.board_poses(rig, CHARUCO, 30, rng, partial=0.2)
     frames = list(calibsim.synthesize_calibration(rig, CHARUCO, len(poses), rng, poses=poses))
     rig_in, videos, target = write_recording(tmp_path, rig, CHARUCO, frames, kind="separate")
     res = run_cli(["calibrate", rig_in, *videos, "--target", target, "-o", tmp_path / "out.yaml", "--json",
@@ -374,7 +405,9 @@ def test_symmetric_board_flips_are_resolved():
 # ---- the object method (the paper's section 2.3) -------------------------------
 @pytest.mark.slow
 def test_object_method_single_frame(tmp_path):
-    rig = ring(height=2.0, look=(0, 0, 0.6), dist=np.zeros(5), centred=True)
+    # the paper's camera model has fx, fy only: principal points at the image centre; the mild
+    # lens distortion is not modelled by the fit (none is known) and costs little
+    rig = ring(height=2.0, look=(0, 0, 0.6), centred=True)
     colors = np.array(DEFAULT_BOX_COLORS_RGB, np.uint8)[:, ::-1]
     target = box_object(1.0, 0.8, 0.6, colors_bgr=colors)
     T_world_obj = calibsim.object_pose(yaw=0.5)
