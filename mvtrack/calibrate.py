@@ -60,6 +60,9 @@ log = logging.getLogger(__name__)
 # ---- tolerances and tuning constants ------------------------------------------------
 #: Fewest accepted views per camera for its intrinsics.
 MIN_VIEWS = 4
+#: Views the sector-based chessboard detector is tried on before it is given up
+#: for a recording in which it never found a board the classic detector missed.
+SB_TRIAL = 60
 #: Fewest ChArUco corners in a view for it to count (partial views allowed).
 MIN_CHARUCO_CORNERS = 8
 #: A view whose sharpness is below this fraction of its camera's median is blurred.
@@ -369,14 +372,20 @@ class _BoardDiagnostics:
     """Hints collected while detecting, for a helpful error when nothing is found."""
 
     marker_ids_seen: set = field(default_factory=set)
+    sb_tries: int = 0
+    sb_found: int = 0
 
 
 def detect_board(image: np.ndarray, target: ChessboardTarget | CharucoTarget,
                  camera: int = 0, frame: int = 0, detector=None,
-                 diagnostics: _BoardDiagnostics | None = None) -> Detection | None:
+                 diagnostics: _BoardDiagnostics | None = None,
+                 sector_based: bool = True) -> Detection | None:
     """Find the board in one view; ``None`` when it is not found (whole, for a chessboard).
 
     ``detector``: a reusable ``cv2.aruco.CharucoDetector`` for ChArUco targets.
+    Chessboards: OpenCV's classic detector, then (``sector_based``) the
+    slower sector-based one, which finds small and oblique boards the classic
+    one misses. ``diagnostics.sb_tries``/``sb_found`` count its calls and finds.
     """
     import cv2
 
@@ -386,7 +395,12 @@ def detect_board(image: np.ndarray, target: ChessboardTarget | CharucoTarget,
         flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
         ok, corners = cv2.findChessboardCorners(grey, size, flags=flags)
         if not ok:
+            if not sector_based:
+                return None
             ok, corners = cv2.findChessboardCornersSB(grey, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+            if diagnostics is not None:
+                diagnostics.sb_tries += 1
+                diagnostics.sb_found += int(ok)
             if not ok:
                 return None
         grid = corners.reshape(target.rows, target.cols, 2)
@@ -545,7 +559,12 @@ class BoardCollector:
             if img.shape[1] != cam.width or img.shape[0] != cam.height:
                 raise CalibrationError(f"frame {frame}: view of {cam.name} is {img.shape[1]}x"
                                        f"{img.shape[0]}, the rig says {cam.width}x{cam.height}")
-            det = detect_board(img, self.target, i, frame, self._detector, self.diagnostics)
+            dg = self.diagnostics
+            # the sector-based detector costs ~10x the classic one; once it has
+            # been tried often without finding anything the classic one missed,
+            # this recording does not need it
+            sb = dg.sb_tries < SB_TRIAL or dg.sb_found > 0
+            det = detect_board(img, self.target, i, frame, self._detector, dg, sector_based=sb)
             if det is None:
                 continue
             self.detections.append(det)
