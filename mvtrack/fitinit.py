@@ -30,11 +30,13 @@ the analytic point Jacobian (eq. 8) chained with the projection Jacobian, and
 Cauchy weights. Per (view, part) group weights make the fit robust to one view
 where a part is hidden: a group whose typical residual is far above that of
 the same part in the other views is down-weighted. The fit runs coarse to fine
-on an image pyramid: at the coarsest level the trunk (root and the root's
-branching children) before the limbs, then everything; at half size a random
-search over each limb's joints scored by the silhouette XOR escapes the local
-minima of the smooth cost (a limb inside the trunk's silhouette, legs crossed
-the wrong way), then everything again, at full size last.
+on an image pyramid: at the coarsest level the limbs with the trunk (root and
+the root's branching children) held at the guess, then everything; at half
+size a random search over each limb's joints and left/right swaps, scored by
+the silhouette XOR and the joint limits, escapes the local minima of the smooth
+cost (a limb inside the trunk's silhouette, legs crossed the wrong way), then
+everything again; at full size last. Soft joint limits keep knees and elbows
+bending the way they can.
 
 Optionally the body's overall size and the lengths of paired limbs are fitted
 as well (:func:`scale_body`), for a body model that is only an approximation
@@ -111,11 +113,30 @@ BODY_PRIOR_WEIGHT = 50.0
 #: which the factor on the z (long) axis makes stiffer.
 JOINT_PRIOR = 10.0
 TWIST_PRIOR_FACTOR = 4.0
+#: Soft joint limits of the default body's parts (by name prefix; right side,
+#: the left mirrors rx and rz), as ranges (deg) of the local rotation vector's
+#: components (rx, ry, rz); ``None`` = unlimited. Knees and elbows bend one way
+#: and barely twist, hips twist little: without them a bent knee can be faked by
+#: twisting thigh and shin. Anatomical ranges as in :mod:`mvtrack.motions`.
+JOINT_LIMITS_DEG = {
+    "shin_r": ((-8.0, 8.0), (-5.0, 150.0), (-30.0, 30.0)),
+    "forearm_r": ((-20.0, 10.0), (-150.0, 5.0), (-90.0, 90.0)),
+    "thigh_r": ((-55.0, 30.0), (-130.0, 35.0), (-50.0, 50.0)),
+    "chest": ((-35.0, 35.0), (-30.0, 60.0), (-45.0, 45.0)),
+    "waist": ((-25.0, 25.0), (-30.0, 30.0), (-35.0, 35.0)),
+    "head": ((-40.0, 40.0), (-50.0, 70.0), (-80.0, 80.0)),
+}
+#: Weight of a joint-limit violation (cost per rad^2, at full resolution; / 4 per level).
+JOINT_LIMIT_WEIGHT = 2000.0
+#: In the limb search a joint-limit excess costs this many XOR pixels per rad^2
+#: (at full resolution; / 4 per level).
+SEARCH_LIMIT_PX_PER_RAD2 = 4000.0
 #: Largest change of a log scale factor of the body in one step.
 MAX_BODY_STEP = 0.05
-#: Random candidates per limb chain and round of the ``search`` stage, and the
-#: standard deviation (rad) of their rotation about each axis of each joint.
-SEARCH_CANDIDATES = 40
+#: Random candidates per joint of a limb (and for the whole limb) and round of the
+#: ``search`` stage, and the standard deviation (rad) of their rotation about
+#: each axis of the joints they move.
+SEARCH_CANDIDATES = 16
 SEARCH_SIGMA = 0.5
 #: Weight of the colour-class terms, and the levels that use them (colours are
 #: learnt from the pose fitted at the coarser levels).
@@ -139,9 +160,13 @@ ROI_MARGIN = 3
 COLOUR_MIN_ACCURACY = 0.75
 COLOUR_MIN_QUALITY = 0.5
 #: Iterations per stage, by name.
-DEFAULT_ITERATIONS = {"torso": 10, "limbs": 10, "all": 12, "body": 12, "search": 1}
-#: Stages run at each level by default (coarsest level first).
-DEFAULT_SCHEDULE = (("torso", "limbs", "all"), ("search", "all"), ("all",))
+DEFAULT_ITERATIONS = {"torso": 10, "limbs": 10, "all": 12, "body": 12, "search": 2}
+#: Stages run at each level by default (coarsest level first). The trunk is held
+#: at the guess while the limbs find their silhouettes, then everything moves:
+#: measured on simulated first frames from a standing guess, a trunk-first stage
+#: let the still misplaced limbs drag the trunk off (a bent knee tilted the
+#: abdomen by 20 degrees) and doubled the median joint error.
+DEFAULT_SCHEDULE = (("limbs", "all"), ("search", "all"), ("all",))
 
 
 @dataclass(frozen=True)
@@ -167,8 +192,10 @@ class FitOptions:
         torso: part names of the trunk (None: the root and its children that
             have more than one child).
         seed: seed of the random limb search (stage ``search``).
-        joint_prior: weight of the prior towards the rest angles (0 = off),
-            see :data:`JOINT_PRIOR`.
+        joint_prior: weight of the prior towards the rest angles (0 = off, which
+            also turns the limits off), see :data:`JOINT_PRIOR`.
+        joint_limit_weight: weight of the soft joint limits
+            (:data:`JOINT_LIMITS_DEG`; 0 = off).
         colour_weight: weight of the colour-class terms (0 = off; they need
             the views): parts are grouped by colour, learnt from the views at
             the current pose, and each group's model region is fitted to the
@@ -189,6 +216,7 @@ class FitOptions:
     torso: tuple[str, ...] | None = None
     seed: int = 0
     joint_prior: float = JOINT_PRIOR
+    joint_limit_weight: float = JOINT_LIMIT_WEIGHT
     colour_weight: float = COLOUR_WEIGHT
     colour_levels: tuple[int, ...] = COLOUR_LEVELS
 
@@ -858,47 +886,91 @@ def _inv_right_jacobian(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + 0.5 * K + c * (K @ K)
 
 
-def joint_prior_cost(body: Body, pose: Pose, twist_factor: float = TWIST_PRIOR_FACTOR) -> float:
-    """The cost of :func:`joint_prior` alone (batched rotation logarithms)."""
-    R = pose.R_local[body.parent_index >= 0]
+def joint_limits(body: Body) -> np.ndarray:
+    """(P, 3, 2) limits (rad) of every part's local rotation vector (-inf/inf where free).
+
+    From :data:`JOINT_LIMITS_DEG` by part name (``_l`` parts mirror the ``_r``
+    entry's rx and rz); the root and unknown parts are free.
+    """
+    lim = np.tile(np.array([-np.inf, np.inf]), (len(body.parts), 3, 1))
+    for j, name in enumerate(body.names):
+        if body.parent_index[j] < 0:
+            continue
+        key, mirror = name, False
+        if name not in JOINT_LIMITS_DEG and name.endswith("_l") and name[:-2] + "_r" in JOINT_LIMITS_DEG:
+            key, mirror = name[:-2] + "_r", True
+        if key not in JOINT_LIMITS_DEG:
+            continue
+        rng = np.radians(np.array(JOINT_LIMITS_DEG[key], float))
+        if mirror:
+            rng[0] = -rng[0][::-1]
+            rng[2] = -rng[2][::-1]
+        lim[j] = rng
+    return lim
+
+
+def _local_rotvecs(body: Body, pose: Pose) -> np.ndarray:
+    """(P, 3) rotation vectors of the local rotations (batched; exact near a half turn too)."""
+    from .rotations import log_so3
+
+    R = pose.R_local
     cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) * 0.5, -1.0, 1.0)
     th = np.arccos(cos)
-    if np.any(th > np.pi - 1e-3):                     # near a half turn: the exact path
-        return joint_prior(body, pose, twist_factor)[0]
     v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
     s = np.where(th < 1e-6, 0.5, th / (2.0 * np.sin(np.maximum(th, 1e-12))))
     w = v * s[:, None]
+    for j in np.flatnonzero(th > np.pi - 1e-3):
+        w[j] = log_so3(R[j])
+    return w
+
+
+def joint_prior_cost(body: Body, pose: Pose, twist_factor: float = TWIST_PRIOR_FACTOR,
+                     limit_weight: float = 0.0, limits: np.ndarray | None = None) -> float:
+    """The cost of :func:`joint_prior` alone."""
+    w = _local_rotvecs(body, pose)
+    free = body.parent_index >= 0
     c = np.array([1.0, 1.0, twist_factor])
-    return float(0.5 * np.sum(c * w * w))
+    cost = 0.5 * float(np.sum(c * w[free] ** 2))
+    if limit_weight > 0:
+        lim = joint_limits(body) if limits is None else limits
+        viol = np.maximum(w - lim[..., 1], 0.0) + np.minimum(w - lim[..., 0], 0.0)
+        cost += 0.5 * limit_weight * float(np.sum(viol[free] ** 2))
+    return cost
 
 
-def joint_prior(body: Body, pose: Pose, twist_factor: float = TWIST_PRIOR_FACTOR
+def joint_prior(body: Body, pose: Pose, twist_factor: float = TWIST_PRIOR_FACTOR,
+                limit_weight: float = 0.0, limits: np.ndarray | None = None
                 ) -> tuple[float, np.ndarray, np.ndarray]:
-    """Prior ``1/2 sum_j sum_k c_k w_jk^2`` on the local rotation vectors of non-root parts.
+    """Prior on the local rotation vectors ``w`` of the non-root parts, and soft limits.
 
-    ``c = (1, 1, twist_factor)``. Returns the cost, its gradient (n,) and its
+    ``1/2 sum_j sum_k c_k w_jk^2`` with ``c = (1, 1, twist_factor)``, plus
+    ``limit_weight / 2`` times the squared excess of each component over its
+    :func:`joint_limits`. Returns the cost, its gradient (n,) and its
     Gauss-Newton Hessian (n, n) with respect to the motion vector.
     """
     from .body import DOF_NAMES
-    from .rotations import log_so3
 
     lay = body.layout
     c = np.array([1.0, 1.0, twist_factor])
+    lim = joint_limits(body) if limits is None else limits
+    W = _local_rotvecs(body, pose)
     cost = 0.0
     g = np.zeros(lay.n)
     H = np.zeros((lay.n, lay.n))
     for j, part in enumerate(body.parts):
         if body.parent_index[j] < 0:
             continue
-        w = log_so3(pose.R_local[j])
-        cost += 0.5 * float(np.sum(c * w * w))
+        w = W[j]
+        viol = np.maximum(w - lim[j, :, 1], 0.0) + np.minimum(w - lim[j, :, 0], 0.0)
+        cost += 0.5 * float(np.sum(c * w * w)) + 0.5 * limit_weight * float(np.sum(viol * viol))
         sl = lay.part_slice(j)
         if sl.stop == sl.start:
             continue
         axes = [DOF_NAMES.index(d) - 3 for d in part.dof]
-        J = _inv_right_jacobian(w)[:, axes]          # (3, k)
-        g[sl] = J.T @ (c * w)
-        H[sl, sl] = J.T @ (c[:, None] * J)
+        J = _inv_right_jacobian(w)[:, axes]          # (3, k): d w / d delta
+        active = (viol != 0.0).astype(float) * limit_weight
+        g[sl] = J.T @ (c * w + active * viol)
+        H[sl, sl] = J.T @ ((c + active)[:, None] * J)
     return cost, g, H
 
 
@@ -975,6 +1047,7 @@ class _Fitter:
         self.cull_back = _make_renderer(body, self.cameras[:1]).cull_back
         self.stages: list[StageLog] = []
         self.rng = np.random.default_rng(options.seed)
+        self.limits = joint_limits(body)
         lay = body.layout
         self.col_part = np.array([j for j, _ in lay.columns], np.int64)
         self.is_rot = np.array([d.startswith("r") for _, d in lay.columns])
@@ -1008,6 +1081,17 @@ class _Fitter:
                 chains.append(chain)
         return chains
 
+    def mirrored_chains(self) -> list[tuple[list[int], list[int]]]:
+        """Pairs of limb chains whose part names differ only by ``_l`` / ``_r``."""
+        chains = {tuple(self.body.names[j] for j in c): c for c in self.limb_chains()}
+        out = []
+        for names, c in chains.items():
+            if all(n.endswith("_l") for n in names):
+                twin = tuple(n[:-2] + "_r" for n in names)
+                if twin in chains:
+                    out.append((c, chains[twin]))
+        return out
+
     def search_limbs(self, level: int, lviews: list[_LevelView], rounds: int, rng: np.random.Generator) -> None:
         """Random search over each limb's joint angles, scored by silhouette XOR.
 
@@ -1018,30 +1102,51 @@ class _Fitter:
         renderer = _make_renderer(self.body, lcams, self.cull_back)
         lay = self.body.layout
 
+        opt = self.options
+        limit_w = SEARCH_LIMIT_PX_PER_RAD2 / 4.0**level if opt.joint_limit_weight > 0 and opt.joint_prior > 0 \
+            else 0.0
+
         def score(pose):
+            """Silhouette XOR (px) plus the joint-limit excess in px."""
             T = forward_kinematics(self.body, pose)
-            return sum(int(np.count_nonzero((renderer.render(T, i)[0] > 0) ^ lv.fg)) for i, lv in enumerate(lviews))
+            xor = sum(int(np.count_nonzero((renderer.render(T, i)[0] > 0) ^ lv.fg)) for i, lv in enumerate(lviews))
+            if limit_w == 0.0:
+                return float(xor)
+            w = _local_rotvecs(self.body, pose)
+            viol = np.maximum(w - self.limits[..., 1], 0.0) + np.minimum(w - self.limits[..., 0], 0.0)
+            return xor + limit_w * float(np.sum(viol ** 2))
 
         best = score(self.pose)
         start = best
         n_eval = 1
         for _ in range(rounds):
+            # left/right swaps of mirrored limbs (side views cannot tell the legs apart)
+            S = np.diag([1.0, -1.0, 1.0])
+            for left, right in self.mirrored_chains():
+                cand = self.pose.copy()
+                for a, b in zip(left, right):
+                    cand.R_local[a] = S @ self.pose.R_local[b] @ S
+                    cand.R_local[b] = S @ self.pose.R_local[a] @ S
+                s = score(cand)
+                n_eval += 1
+                if s < best:
+                    best, self.pose = s, cand
             for chain in self.limb_chains():
-                cols = np.concatenate([np.arange(lay.part_slice(j).start, lay.part_slice(j).stop) for j in chain])
-                cols = cols[self.is_rot[cols]]
-                if len(cols) == 0:
-                    continue
-                for _k in range(SEARCH_CANDIDATES):
-                    cand = self.pose.copy()
-                    for j in chain:
-                        cand.R_local[j] = cand.R_local[j] @ exp_so3(self._part_axes(j) @ rng.normal(
-                            0.0, SEARCH_SIGMA, len(self.body.parts[j].dof)))
-                    s = score(cand)
-                    n_eval += 1
-                    if s < best:
-                        best, self.pose = s, cand
+                # candidates: each joint of the chain alone (proximal first), then the whole chain
+                for subset in [[j] for j in chain] + ([chain] if len(chain) > 1 else []):
+                    for _k in range(SEARCH_CANDIDATES):
+                        cand = self.pose.copy()
+                        for j in subset:
+                            k = len(self.body.parts[j].dof)
+                            if k:
+                                cand.R_local[j] = cand.R_local[j] @ exp_so3(
+                                    self._part_axes(j) @ rng.normal(0.0, SEARCH_SIGMA, k))
+                        s = score(cand)
+                        n_eval += 1
+                        if s < best:
+                            best, self.pose = s, cand
         self.stages.append(StageLog(level, "search", rounds, n_eval, float(start), float(best)))
-        log.debug("fit-init: level %d search %d renders xor %d -> %d px", level, n_eval, start, best)
+        log.debug("fit-init: level %d search %d renders score %.0f -> %.0f px", level, n_eval, start, best)
 
     def _part_axes(self, j: int) -> np.ndarray:
         """(3, k) unit axes of part j's rotation dofs (its dofs must all be rotations)."""
@@ -1066,6 +1171,7 @@ class _Fitter:
         renderer = _make_renderer(self.body, lcams, self.cull_back)
         prior_w = BODY_PRIOR_WEIGHT / 4.0**level
         joint_w = opt.joint_prior / 4.0**level
+        limit_w = (opt.joint_limit_weight / opt.joint_prior) if opt.joint_prior > 0 else 0.0
         n_groups = len(lviews) * self.P
 
         def evaluate(pose, body, rend):
@@ -1081,7 +1187,7 @@ class _Fitter:
         def total_cost(terms, G, logf, pose):
             c = _cost(terms, G)
             if joint_w > 0:
-                c += joint_w * joint_prior_cost(self.body, pose)
+                c += joint_w * joint_prior_cost(self.body, pose, limit_weight=limit_w, limits=self.limits)
             if with_body:
                 c += prior_w * float(np.sum(logf ** 2))
             return c
@@ -1103,7 +1209,7 @@ class _Fitter:
             A = (rows * W[:, None]).T @ rows
             b = rows.T @ (W * terms.r)
             if joint_w > 0:
-                _, gp, Hp = joint_prior(self.body, self.pose)
+                _, gp, Hp = joint_prior(self.body, self.pose, limit_weight=limit_w, limits=self.limits)
                 A[:nc, :nc] += joint_w * Hp[np.ix_(cols, cols)]
                 b[:nc] += joint_w * gp[cols]
             if with_body:   # prior prior_w * |log f|^2 (gradient 2 prior_w log f, Gauss-Newton 2 prior_w)

@@ -234,14 +234,20 @@ def test_fit_from_a_guess_15cm_and_20deg_off(body, cams, seed):
 
 
 def test_fit_silhouettes_only(body, cams):
-    """Without the colour classes (no views) the silhouettes alone still converge."""
-    rng = np.random.default_rng(5)
-    truth = walking_pose(body, rng)
-    views, bgs = render_views(body, cams, truth, rng)
-    res = fit_pose(cams, body, masks_of(views, bgs), perturbed(truth, rng))
-    err = mean_joint_error(body, res.T_world_part, forward_kinematics(body, truth))
-    print(f"silhouettes only: {1000 * err:.1f} mm")
-    assert err < 0.03
+    """Without the colour classes (no views) the silhouettes alone still converge.
+
+    Hands are their weak point: a forearm seen against the trunk in most views
+    has no silhouette to follow (12 seeds: mean 14 mm, worst 34 mm).
+    """
+    errs = []
+    for seed in (0, 1, 2):
+        rng = np.random.default_rng(seed)
+        truth = walking_pose(body, rng)
+        views, bgs = render_views(body, cams, truth, rng)
+        res = fit_pose(cams, body, masks_of(views, bgs), perturbed(truth, rng))
+        errs.append(mean_joint_error(body, res.T_world_part, forward_kinematics(body, truth)))
+    print(f"silhouettes only: {np.round(np.array(errs) * 1000, 1)} mm")
+    assert np.mean(errs) < 0.02 and max(errs) < 0.035
 
 
 def test_standing_preset_converges_on_the_first_walk_frame(body, cams):
