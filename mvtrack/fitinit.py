@@ -113,6 +113,8 @@ BODY_PRIOR_WEIGHT = 50.0
 #: which the factor on the z (long) axis makes stiffer.
 JOINT_PRIOR = 10.0
 TWIST_PRIOR_FACTOR = 4.0
+#: Where the joint prior pulls: "start" (the pose the fit starts from) or "rest".
+PRIOR_CENTRE = "start"
 #: Soft joint limits of the default body's parts (by name prefix; right side,
 #: the left mirrors rx and rz), as ranges (deg) of the local rotation vector's
 #: components (rx, ry, rz); ``None`` = unlimited. Knees and elbows bend one way
@@ -138,6 +140,10 @@ MAX_BODY_STEP = 0.05
 #: each axis of the joints they move.
 SEARCH_CANDIDATES = 16
 SEARCH_SIGMA = 0.5
+#: ... and candidates drawn anywhere in the joint's range (see ``_candidate_rotation``),
+#: with this largest rotation (rad) about each axis of a joint without limits.
+SEARCH_GLOBAL_CANDIDATES = 8
+SEARCH_GLOBAL_ANGLE = 2.0
 #: Weight of the colour-class terms, and the levels that use them (colours are
 #: learnt from the pose fitted at the coarser levels).
 COLOUR_WEIGHT = 0.5
@@ -159,6 +165,17 @@ ROI_MARGIN = 3
 #: COLOUR_MIN_QUALITY.
 COLOUR_MIN_ACCURACY = 0.75
 COLOUR_MIN_QUALITY = 0.5
+#: Photo-consistency score of the limb search (with the views): colour differences
+#: are truncated at PHOTO_CAP grey levels; a surface point counts as seen by a
+#: second view when its rendered depth there agrees within PHOTO_DEPTH_TOL (m);
+#: the mean truncated difference, times the number of pairs at the start of the
+#: search, is weighted by PHOTO_WEIGHT against the silhouette XOR (px).
+PHOTO_CAP = 60.0
+PHOTO_DEPTH_TOL = 0.05
+PHOTO_WEIGHT = 0.5
+#: The limb search skips the photo term of a candidate that could not win even if
+#: its photo term were this fraction below the best one's.
+PHOTO_MAX_GAIN = 0.25
 #: Iterations per stage, by name.
 DEFAULT_ITERATIONS = {"torso": 10, "limbs": 10, "all": 12, "body": 12, "search": 2}
 #: Stages run at each level by default (coarsest level first). The trunk is held
@@ -196,6 +213,11 @@ class FitOptions:
             also turns the limits off), see :data:`JOINT_PRIOR`.
         joint_limit_weight: weight of the soft joint limits
             (:data:`JOINT_LIMITS_DEG`; 0 = off).
+        prior_centre: the joint prior pulls towards the ``start`` pose (the
+            guess, or the tracker's estimate; a limb search moves it to its
+            result) or the ``rest`` pose.
+        photo_weight: weight of the photo-consistency of the views in the limb
+            search (0 = off; needs the views), see :func:`photo_inconsistency`.
         colour_weight: weight of the colour-class terms (0 = off; they need
             the views): parts are grouped by colour, learnt from the views at
             the current pose, and each group's model region is fitted to the
@@ -217,6 +239,8 @@ class FitOptions:
     seed: int = 0
     joint_prior: float = JOINT_PRIOR
     joint_limit_weight: float = JOINT_LIMIT_WEIGHT
+    prior_centre: str = PRIOR_CENTRE
+    photo_weight: float = PHOTO_WEIGHT
     colour_weight: float = COLOUR_WEIGHT
     colour_levels: tuple[int, ...] = COLOUR_LEVELS
 
@@ -350,6 +374,7 @@ class _LevelView:
     edge_gy: np.ndarray | None = None
     classes: list = field(default_factory=list)
     fg_box: tuple[int, int, int, int] | None = None   # (y0, y1, x0, x1) of fg, None if empty
+    image: np.ndarray | None = None                    # (h, w, 3) float32 colour view at this level
 
     def __post_init__(self):
         r = np.flatnonzero(self.fg.any(axis=1))
@@ -549,6 +574,17 @@ def downscale_mask(mask: np.ndarray, level: int) -> np.ndarray:
     return m >= 0.5
 
 
+def _downscale_colour(image: np.ndarray, level: int) -> np.ndarray:
+    """(H, W, 3) -> (H >> level, W >> level, 3) float32 by area averaging."""
+    c = np.asarray(image, np.float32)
+    if c.ndim == 2:
+        c = np.repeat(c[..., None], 3, axis=2)
+    for _ in range(level):
+        h, w = c.shape[:2]
+        c = cv2.resize(c[: h - h % 2, : w - w % 2], (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    return c
+
+
 def _downscale_grey(image: np.ndarray, level: int) -> np.ndarray:
     g = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     g = np.asarray(g, np.float32)
@@ -573,6 +609,8 @@ def _level_views(cameras: Sequence[Camera], masks: Sequence[np.ndarray], level: 
         fg = downscale_mask(m, level)
         sdf, gx, gy = _smooth_gradients(signed_distance(fg))
         lv = _LevelView(lc, fg, sdf, gx, gy)
+        if views is not None:
+            lv.image = _downscale_colour(views[i], level)
         if with_edges and views is not None:
             grey = np.clip(_downscale_grey(views[i], level), 0, 255).astype(np.uint8)
             edges = cv2.Canny(grey, CANNY_LOW, CANNY_HIGH)
@@ -580,6 +618,56 @@ def _level_views(cameras: Sequence[Camera], masks: Sequence[np.ndarray], level: 
             lv.edge_dt, lv.edge_gx, lv.edge_gy = _smooth_gradients(dt.astype(np.float32))
         out.append(lv)
     return out
+
+
+def photo_inconsistency(cameras: Sequence[Camera], images: Sequence[np.ndarray],
+                        renders: Sequence[tuple[np.ndarray, np.ndarray]], stride: int = 1,
+                        depth_tol: float = PHOTO_DEPTH_TOL) -> tuple[float, int]:
+    """How differently the views see the model's surface: (mean truncated difference, pairs).
+
+    Every ``stride``-th model pixel of each view is back-projected with its
+    rendered depth and looked up in every other view that sees the same part
+    there (rendered depth within ``depth_tol``); the colour difference (BGR
+    norm, truncated at :data:`PHOTO_CAP`, divided by it) is averaged over all
+    such pairs. A limb placed wrongly inside the silhouettes sees the trunk in
+    one view and a leg in another; the right pose sees its own texture twice.
+
+    Args:
+        cameras: pinhole cameras of the images; images: (h, w, 3) float32 views;
+        renders: per view (labels, depth) of the pose.
+    """
+    tot = 0.0
+    n = 0
+    for a, (cam_a, (lab_a, dep_a)) in enumerate(zip(cameras, renders)):
+        v, u = np.nonzero(lab_a[::stride, ::stride])
+        if len(u) == 0:
+            continue
+        v, u = v * stride, u * stride
+        _, p_world = _points_from_pixels(cam_a, u.astype(float), v.astype(float), dep_a[v, u].astype(float))
+        col_a = images[a][v, u]
+        part_a = lab_a[v, u]
+        for b, (cam_b, (lab_b, dep_b)) in enumerate(zip(cameras, renders)):
+            if b == a:
+                continue
+            p_cam = cam_b.world_to_cam(p_world)
+            z = p_cam[:, 2]
+            ok = z > 1e-6
+            ub = np.full(len(z), -1)
+            vb = np.full(len(z), -1)
+            K = cam_b.K
+            ub[ok] = np.round(K[0, 0] * p_cam[ok, 0] / z[ok] + K[0, 1] * p_cam[ok, 1] / z[ok] + K[0, 2]).astype(int)
+            vb[ok] = np.round(K[1, 1] * p_cam[ok, 1] / z[ok] + K[1, 2]).astype(int)
+            h, w = lab_b.shape
+            ok &= (ub >= 0) & (ub < w) & (vb >= 0) & (vb < h)
+            idx = np.flatnonzero(ok)
+            ok2 = (lab_b[vb[idx], ub[idx]] == part_a[idx]) & (np.abs(dep_b[vb[idx], ub[idx]] - z[idx]) < depth_tol)
+            idx = idx[ok2]
+            if len(idx) == 0:
+                continue
+            d = np.linalg.norm(images[b][vb[idx], ub[idx]] - col_a[idx], axis=1)
+            tot += float(np.sum(np.minimum(d, PHOTO_CAP))) / PHOTO_CAP
+            n += len(idx)
+    return (tot / n if n else 1.0), n
 
 
 # ---------------------------------------------------------------------------
@@ -909,11 +997,10 @@ def joint_limits(body: Body) -> np.ndarray:
     return lim
 
 
-def _local_rotvecs(body: Body, pose: Pose) -> np.ndarray:
-    """(P, 3) rotation vectors of the local rotations (batched; exact near a half turn too)."""
+def _rotvecs(R: np.ndarray) -> np.ndarray:
+    """(P, 3, 3) rotations -> (P, 3) rotation vectors (batched; exact near a half turn too)."""
     from .rotations import log_so3
 
-    R = pose.R_local
     cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) * 0.5, -1.0, 1.0)
     th = np.arccos(cos)
     v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
@@ -924,14 +1011,28 @@ def _local_rotvecs(body: Body, pose: Pose) -> np.ndarray:
     return w
 
 
+def _local_rotvecs(body: Body, pose: Pose) -> np.ndarray:
+    """(P, 3) rotation vectors of the local rotations (from rest)."""
+    return _rotvecs(pose.R_local)
+
+
+def _prior_vecs(pose: Pose, reference: np.ndarray | None) -> np.ndarray:
+    """(P, 3) rotation vectors of the local rotations relative to ``reference`` (None: rest)."""
+    if reference is None:
+        return _rotvecs(pose.R_local)
+    return _rotvecs(np.swapaxes(reference, 1, 2) @ pose.R_local)
+
+
 def joint_prior_cost(body: Body, pose: Pose, twist_factor: float = TWIST_PRIOR_FACTOR,
-                     limit_weight: float = 0.0, limits: np.ndarray | None = None) -> float:
+                     limit_weight: float = 0.0, limits: np.ndarray | None = None,
+                     reference: np.ndarray | None = None) -> float:
     """The cost of :func:`joint_prior` alone."""
-    w = _local_rotvecs(body, pose)
     free = body.parent_index >= 0
     c = np.array([1.0, 1.0, twist_factor])
-    cost = 0.5 * float(np.sum(c * w[free] ** 2))
+    u = _prior_vecs(pose, reference)
+    cost = 0.5 * float(np.sum(c * u[free] ** 2))
     if limit_weight > 0:
+        w = _local_rotvecs(body, pose)
         lim = joint_limits(body) if limits is None else limits
         viol = np.maximum(w - lim[..., 1], 0.0) + np.minimum(w - lim[..., 0], 0.0)
         cost += 0.5 * limit_weight * float(np.sum(viol[free] ** 2))
@@ -939,13 +1040,15 @@ def joint_prior_cost(body: Body, pose: Pose, twist_factor: float = TWIST_PRIOR_F
 
 
 def joint_prior(body: Body, pose: Pose, twist_factor: float = TWIST_PRIOR_FACTOR,
-                limit_weight: float = 0.0, limits: np.ndarray | None = None
-                ) -> tuple[float, np.ndarray, np.ndarray]:
-    """Prior on the local rotation vectors ``w`` of the non-root parts, and soft limits.
+                limit_weight: float = 0.0, limits: np.ndarray | None = None,
+                reference: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+    """Prior on the local rotations of the non-root parts, and soft joint limits.
 
-    ``1/2 sum_j sum_k c_k w_jk^2`` with ``c = (1, 1, twist_factor)``, plus
-    ``limit_weight / 2`` times the squared excess of each component over its
-    :func:`joint_limits`. Returns the cost, its gradient (n,) and its
+    ``1/2 sum_j sum_k c_k u_jk^2`` with ``c = (1, 1, twist_factor)`` for the
+    rotation vectors ``u_j`` of each local rotation relative to ``reference``
+    ((P, 3, 3) local rotations; None: the rest pose), plus ``limit_weight / 2``
+    times the squared excess of each component of the local rotation vector
+    over its :func:`joint_limits`. Returns the cost, its gradient (n,) and its
     Gauss-Newton Hessian (n, n) with respect to the motion vector.
     """
     from .body import DOF_NAMES
@@ -954,23 +1057,25 @@ def joint_prior(body: Body, pose: Pose, twist_factor: float = TWIST_PRIOR_FACTOR
     c = np.array([1.0, 1.0, twist_factor])
     lim = joint_limits(body) if limits is None else limits
     W = _local_rotvecs(body, pose)
+    U = W if reference is None else _prior_vecs(pose, reference)
     cost = 0.0
     g = np.zeros(lay.n)
     H = np.zeros((lay.n, lay.n))
     for j, part in enumerate(body.parts):
         if body.parent_index[j] < 0:
             continue
-        w = W[j]
+        w, u = W[j], U[j]
         viol = np.maximum(w - lim[j, :, 1], 0.0) + np.minimum(w - lim[j, :, 0], 0.0)
-        cost += 0.5 * float(np.sum(c * w * w)) + 0.5 * limit_weight * float(np.sum(viol * viol))
+        cost += 0.5 * float(np.sum(c * u * u)) + 0.5 * limit_weight * float(np.sum(viol * viol))
         sl = lay.part_slice(j)
         if sl.stop == sl.start:
             continue
         axes = [DOF_NAMES.index(d) - 3 for d in part.dof]
-        J = _inv_right_jacobian(w)[:, axes]          # (3, k): d w / d delta
+        Ju = _inv_right_jacobian(u)[:, axes]         # (3, k): d u / d delta
+        Jw = Ju if reference is None else _inv_right_jacobian(w)[:, axes]
         active = (viol != 0.0).astype(float) * limit_weight
-        g[sl] = J.T @ (c * w + active * viol)
-        H[sl, sl] = J.T @ ((c + active)[:, None] * J)
+        g[sl] = Ju.T @ (c * u) + Jw.T @ (active * viol)
+        H[sl, sl] = Ju.T @ (c[:, None] * Ju) + Jw.T @ (active[:, None] * Jw)
     return cost, g, H
 
 
@@ -1048,6 +1153,9 @@ class _Fitter:
         self.stages: list[StageLog] = []
         self.rng = np.random.default_rng(options.seed)
         self.limits = joint_limits(body)
+        if options.prior_centre not in ("start", "rest"):
+            raise ValueError(f"prior_centre: expected start or rest, got {options.prior_centre!r}")
+        self.prior_ref = pose.R_local.copy() if options.prior_centre == "start" else None
         lay = body.layout
         self.col_part = np.array([j for j, _ in lay.columns], np.int64)
         self.is_rot = np.array([d.startswith("r") for _, d in lay.columns])
@@ -1081,6 +1189,27 @@ class _Fitter:
                 chains.append(chain)
         return chains
 
+    def _candidate_rotation(self, j: int, R: np.ndarray, rng: np.random.Generator, anywhere: bool) -> np.ndarray:
+        """A random local rotation of part j: near ``R``, or (``anywhere``) drawn over its range.
+
+        The range is the joint-limit box where the part has one (a knee or an
+        elbow anywhere in its bend), else rotation vectors up to
+        :data:`SEARCH_GLOBAL_ANGLE` from rest; the part's own dofs only.
+        """
+        from .body import DOF_NAMES
+
+        dofs = [DOF_NAMES.index(d) - 3 for d in self.body.parts[j].dof]
+        if not dofs:
+            return R
+        if not anywhere:
+            return R @ exp_so3(self._part_axes(j) @ rng.normal(0.0, SEARCH_SIGMA, len(dofs)))
+        w = _rotvecs(R[None])[0]
+        lo, hi = self.limits[j, :, 0], self.limits[j, :, 1]
+        lo = np.where(np.isfinite(lo), lo, -SEARCH_GLOBAL_ANGLE)
+        hi = np.where(np.isfinite(hi), hi, SEARCH_GLOBAL_ANGLE)
+        w[dofs] = rng.uniform(lo[dofs], hi[dofs])
+        return exp_so3(w)
+
     def mirrored_chains(self) -> list[tuple[list[int], list[int]]]:
         """Pairs of limb chains whose part names differ only by ``_l`` / ``_r``."""
         chains = {tuple(self.body.names[j] for j in c): c for c in self.limb_chains()}
@@ -1106,15 +1235,36 @@ class _Fitter:
         limit_w = SEARCH_LIMIT_PX_PER_RAD2 / 4.0**level if opt.joint_limit_weight > 0 and opt.joint_prior > 0 \
             else 0.0
 
-        def score(pose):
-            """Silhouette XOR (px) plus the joint-limit excess in px."""
+        use_photo = opt.photo_weight > 0 and all(lv.image is not None for lv in lviews)
+        photo_pairs = [0]
+
+        best_photo = [np.inf]
+
+        def score(pose, bound=np.inf):
+            """Silhouette XOR (px), plus the joint-limit excess and the photo-inconsistency in px.
+
+            The photo term is only computed when the rest leaves the candidate a
+            chance to beat ``bound`` (it can gain at most PHOTO_MAX_GAIN of the
+            best photo term so far); otherwise the lower bound is returned.
+            """
             T = forward_kinematics(self.body, pose)
-            xor = sum(int(np.count_nonzero((renderer.render(T, i)[0] > 0) ^ lv.fg)) for i, lv in enumerate(lviews))
-            if limit_w == 0.0:
-                return float(xor)
-            w = _local_rotvecs(self.body, pose)
-            viol = np.maximum(w - self.limits[..., 1], 0.0) + np.minimum(w - self.limits[..., 0], 0.0)
-            return xor + limit_w * float(np.sum(viol ** 2))
+            renders = [renderer.render(T, i) for i in range(len(lviews))]
+            total = float(sum(np.count_nonzero((lab > 0) ^ lv.fg) for (lab, _), lv in zip(renders, lviews)))
+            if limit_w > 0.0:
+                w = _local_rotvecs(self.body, pose)
+                viol = np.maximum(w - self.limits[..., 1], 0.0) + np.minimum(w - self.limits[..., 0], 0.0)
+                total += limit_w * float(np.sum(viol ** 2))
+            if use_photo:
+                if photo_pairs[0] and total + (1.0 - PHOTO_MAX_GAIN) * best_photo[0] >= bound:
+                    return total + (1.0 - PHOTO_MAX_GAIN) * best_photo[0]
+                mean, pairs = photo_inconsistency(lcams, [lv.image for lv in lviews], renders)
+                if photo_pairs[0] == 0:
+                    photo_pairs[0] = max(pairs, 1)        # the scale: pairs at the start pose
+                photo = opt.photo_weight * photo_pairs[0] * mean
+                if total + photo < bound:
+                    best_photo[0] = photo
+                total += photo
+            return total
 
         best = score(self.pose)
         start = best
@@ -1127,24 +1277,24 @@ class _Fitter:
                 for a, b in zip(left, right):
                     cand.R_local[a] = S @ self.pose.R_local[b] @ S
                     cand.R_local[b] = S @ self.pose.R_local[a] @ S
-                s = score(cand)
+                s = score(cand, best)
                 n_eval += 1
                 if s < best:
                     best, self.pose = s, cand
             for chain in self.limb_chains():
                 # candidates: each joint of the chain alone (proximal first), then the whole chain
                 for subset in [[j] for j in chain] + ([chain] if len(chain) > 1 else []):
-                    for _k in range(SEARCH_CANDIDATES):
+                    for k in range(SEARCH_CANDIDATES + SEARCH_GLOBAL_CANDIDATES):
                         cand = self.pose.copy()
                         for j in subset:
-                            k = len(self.body.parts[j].dof)
-                            if k:
-                                cand.R_local[j] = cand.R_local[j] @ exp_so3(
-                                    self._part_axes(j) @ rng.normal(0.0, SEARCH_SIGMA, k))
-                        s = score(cand)
+                            cand.R_local[j] = self._candidate_rotation(j, cand.R_local[j], rng,
+                                                                       k >= SEARCH_CANDIDATES)
+                        s = score(cand, best)
                         n_eval += 1
                         if s < best:
                             best, self.pose = s, cand
+        if self.prior_ref is not None:
+            self.prior_ref = self.pose.R_local.copy()     # the search's result is the new start
         self.stages.append(StageLog(level, "search", rounds, n_eval, float(start), float(best)))
         log.debug("fit-init: level %d search %d renders score %.0f -> %.0f px", level, n_eval, start, best)
 
@@ -1187,7 +1337,8 @@ class _Fitter:
         def total_cost(terms, G, logf, pose):
             c = _cost(terms, G)
             if joint_w > 0:
-                c += joint_w * joint_prior_cost(self.body, pose, limit_weight=limit_w, limits=self.limits)
+                c += joint_w * joint_prior_cost(self.body, pose, limit_weight=limit_w, limits=self.limits,
+                                                reference=self.prior_ref)
             if with_body:
                 c += prior_w * float(np.sum(logf ** 2))
             return c
@@ -1209,7 +1360,8 @@ class _Fitter:
             A = (rows * W[:, None]).T @ rows
             b = rows.T @ (W * terms.r)
             if joint_w > 0:
-                _, gp, Hp = joint_prior(self.body, self.pose, limit_weight=limit_w, limits=self.limits)
+                _, gp, Hp = joint_prior(self.body, self.pose, limit_weight=limit_w, limits=self.limits,
+                                        reference=self.prior_ref)
                 A[:nc, :nc] += joint_w * Hp[np.ix_(cols, cols)]
                 b[:nc] += joint_w * gp[cols]
             if with_body:   # prior prior_w * |log f|^2 (gradient 2 prior_w log f, Gauss-Newton 2 prior_w)

@@ -43,6 +43,8 @@ class SilhouetteOptions:
         shadow_min_brightness: darkening down to this brightness ratio with
             unchanged chromaticity counts as shadow (1.0 disables shadows).
         median_px: median filter (3 or 5; smaller = off) of the per-pixel score.
+        edge_fraction: near the boundary a pixel's score must reach this fraction
+            of the strongest score within 2 px (0 = off), see :func:`raw_foreground`.
         open_px: opening kernel (px at 240 lines; scaled with the image).
         close_px: closing kernel (px at 240 lines).
         min_blob_frac: blobs smaller than this fraction of the image are dropped.
@@ -54,6 +56,7 @@ class SilhouetteOptions:
     min_difference: float = 12.0
     shadow_min_brightness: float = 0.55
     median_px: int = 3
+    edge_fraction: float = 0.25
     open_px: int = 0
     close_px: int = 3
     min_blob_frac: float = 0.0008
@@ -160,8 +163,21 @@ def distortion_score(frame: np.ndarray, background: Background,
 
 def raw_foreground(frame: np.ndarray, background: Background,
                    options: SilhouetteOptions = SilhouetteOptions()) -> np.ndarray:
-    """Per-pixel foreground decision before morphology: (H, W) bool."""
-    return distortion_score(frame, background, options) > 1.0
+    """Per-pixel foreground decision before morphology: (H, W) bool.
+
+    Pixels within two of the boundary must also reach ``edge_fraction`` of the
+    strongest score around them (5x5): the halo that lossy video (ringing,
+    subsampled chroma) and blur leave next to a contrasty subject is a weak
+    copy of its neighbour's difference, not foreground of its own.
+    """
+    score = distortion_score(frame, background, options)
+    fg = score > 1.0
+    if options.edge_fraction > 0 and fg.any():
+        k = np.ones((5, 5), np.uint8)
+        band = fg & (cv2.erode(fg.astype(np.uint8), k, borderType=cv2.BORDER_REPLICATE) == 0)
+        local_max = cv2.dilate(score, k)
+        fg &= ~(band & (score < options.edge_fraction * local_max))
+    return fg
 
 
 def _kernel(px: int, height: int) -> np.ndarray | None:

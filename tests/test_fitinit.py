@@ -476,3 +476,25 @@ def test_cli_errors(recording, tmp_path):
     r = run_cli(base + ["--frame", "99"])
     assert r.exit_code == 4
     assert not (tmp_path / "x.jsonl").exists()
+
+
+def test_cli_on_the_shipped_sample(body, tmp_path):
+    """make demo's step: the pitch sample from its rough guess (standing, position and heading)."""
+    import os
+
+    from mvtrack.posefile import read_single_pose
+
+    sample = "data_samples"
+    if not os.path.exists(os.path.join(sample, "video.avi")):
+        pytest.skip("no shipped sample in this checkout")
+    out = tmp_path / "init.jsonl"
+    r = run_cli(["fit-init", f"{sample}/rig.yaml", f"{sample}/video.avi", "--body", "configs/body_default.yaml",
+                 "--guess", f"{sample}/guess.yaml", "--background", f"{sample}/background.avi", "--json",
+                 "-o", out])
+    assert r.exit_code == 0, r.output
+    report = json.loads(r.output)
+    truth = read_single_pose(f"{sample}/truth.jsonl").T_array(body)
+    err = mean_joint_error(body, read_single_pose(out).T_array(body), truth)
+    print(f"shipped sample: {1000 * err:.1f} mm, IoU {report['mean_iou_before']} -> {report['mean_iou_after']}, "
+          f"{report['seconds']} s")
+    assert err < MAX_MEAN_JOINT_ERROR
