@@ -58,9 +58,26 @@ SIL_SMOOTH_TAPS = 5
 #: Outline points are the model's foreground pixels with a background neighbour, sampled every
 #: ``2**level * SIL_STRIDE``-th pixel at each level.
 SIL_STRIDE = 1
+#: Band (level-0 px) around the subject's box in which the distance field is exact; beyond it it is
+#: clamped (a model point that far from every silhouette pixel is left to the key-frame re-fit).
+SIL_BAND_PX = 32
 #: Signed distance (level-0 px) of an outline pixel's centre from the outline: the pixel is the
 #: model's outermost one, whose centre lies on average half a pixel inside.
 OUTLINE_INSET_PX = 0.5
+#: Weight of a coverage pair (an uncovered foreground pixel pulling its nearest model pixel)
+#: relative to an outline point.
+COVERAGE_WEIGHT = 1.0
+#: At most this many coverage pairs per view and level.
+COVERAGE_CAP = 1500
+#: Flow points on the background of the reference frame's silhouette (grown by FLOW_GATE_PX) are
+#: left out of the flow equations (their reference is the static background, which pins a limb).
+FLOW_GATE = True
+FLOW_GATE_PX = 1
+#: Renders kept by :class:`CachedRenderer`.
+RENDER_CACHE = 2
+#: The outline is re-extracted from a render at the current estimate at the start of the finest
+#: this many levels (the coarser ones use the frame's render).
+SIL_RERENDER_LEVELS = 1
 #: Fallback information ratio (grey^2/px^2: a flow point's squared gradient) when a pass has no
 #: flow points to compare with.
 FALLBACK_INFO_RATIO = 100.0
@@ -162,8 +179,68 @@ class ForegroundModel:
         return dec
 
     def mask(self, view: np.ndarray) -> np.ndarray:
-        """(H, W, 3) uint8 BGR -> (H, W) bool foreground silhouette."""
-        return clean_mask(self.raw(view), self.options)
+        """(H, W, 3) uint8 BGR -> (H, W) bool foreground silhouette (cleaned in the subject's box)."""
+        return clean_roi(self.raw(view), self.options)[0]
+
+
+_POOL = np.ones((2, 2), np.uint8)
+
+
+def _roi(raw: np.ndarray, options: SilhouetteOptions, margin: int):
+    """Box (y0, y1, x0, x1) around the blobs of a raw decision that survive the blob filter
+    (found on a 2x max-pooled copy), grown by ``margin``; None when there is none."""
+    H, W = raw.shape
+    small = np.ascontiguousarray(cv2.dilate(raw, _POOL)[1::2, 1::2])  # 2x2 max-pool
+    n, _, stats, _ = cv2.connectedComponentsWithStats(small, connectivity=8)
+    if n <= 1:
+        return None
+    areas = stats[1:, cv2.CC_STAT_AREA] * 4.0
+    keep = areas >= max(options.min_blob_frac * H * W, options.min_blob_rel * areas.max())
+    st = stats[1:][keep]
+    x0 = 2 * int(st[:, cv2.CC_STAT_LEFT].min()) - margin
+    y0 = 2 * int(st[:, cv2.CC_STAT_TOP].min()) - margin
+    x1 = 2 * int((st[:, cv2.CC_STAT_LEFT] + st[:, cv2.CC_STAT_WIDTH]).max()) + margin
+    y1 = 2 * int((st[:, cv2.CC_STAT_TOP] + st[:, cv2.CC_STAT_HEIGHT]).max()) + margin
+    return max(y0, 0), min(y1, H), max(x0, 0), min(x1, W)
+
+
+def clean_roi(raw: np.ndarray, options: SilhouetteOptions = SilhouetteOptions(), margin: int = 0):
+    """:func:`mvtrack.silhouette.clean_mask` of a raw decision, done in the box around the subject.
+
+    Kernel sizes and blob areas are those of the whole image. Returns (mask (H, W) bool,
+    box (y0, y1, x0, x1) grown by ``margin`` or None when nothing is foreground).
+    """
+    from .silhouette import _kernel
+
+    H, W = raw.shape
+    pad = 8
+    box = _roi(raw, options, max(margin, pad))
+    out = np.zeros((H, W), bool)
+    if box is None:
+        return out, None
+    y0, y1, x0, x1 = box
+    m = np.ascontiguousarray(raw[y0:y1, x0:x1], np.uint8)
+    ko = _kernel(options.open_px, H)
+    if ko is not None:
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, ko)
+    kc = _kernel(options.close_px, H)
+    if kc is not None:
+        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, kc)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    if n > 1:
+        areas = stats[1:, cv2.CC_STAT_AREA]
+        keep = np.concatenate([[False], areas >= max(options.min_blob_frac * H * W, options.min_blob_rel * areas.max())])
+        m = keep[lab].astype(np.uint8)
+    inv = (1 - m).astype(np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(inv, connectivity=4)
+    if n > 1:
+        bx, by, bw, bh, area = (stats[:, i] for i in range(5))
+        inner = (bx > 0) & (by > 0) & (bx + bw < m.shape[1]) & (by + bh < m.shape[0])
+        small = inner & (area < options.hole_frac * H * W)
+        small[0] = False
+        m = m | small[lab].astype(np.uint8)
+    out[y0:y1, x0:x1] = m > 0
+    return out, box
 
 
 def signed_distance_fast(mask: np.ndarray) -> np.ndarray:
@@ -192,12 +269,33 @@ class SilhouetteFrame:
     mask: np.ndarray
     stacks: list
 
+    @property
+    def dilated(self) -> np.ndarray:
+        """The mask grown by :data:`FLOW_GATE_PX` (cached)."""
+        d = getattr(self, "_dilated", None)
+        if d is None:
+            k = 2 * FLOW_GATE_PX + 1
+            d = cv2.dilate(self.mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+            self._dilated = d
+        return d
 
-def silhouette_frame(mask: np.ndarray, levels: int) -> SilhouetteFrame:
-    """The distance-field pyramid of a foreground mask (see :class:`SilhouetteFrame`)."""
+
+def silhouette_frame(mask: np.ndarray, levels: int, box=None) -> SilhouetteFrame:
+    """The distance-field pyramid of a foreground mask (see :class:`SilhouetteFrame`).
+
+    ``box``: (y0, y1, x0, x1) of the subject grown by :data:`SIL_BAND_PX` (from
+    :func:`clean_roi`): the distance is exact inside it and clamped to the band outside
+    (points farther than the band from the silhouette do not pull).
+    """
     if levels == 0:
         return SilhouetteFrame(np.asarray(mask, bool), [])
-    D = signed_distance_fast(mask)
+    H, W = mask.shape
+    if box is None:
+        D = signed_distance_fast(mask)
+    else:
+        y0, y1, x0, x1 = box
+        D = np.full((H, W), np.float32(SIL_BAND_PX))
+        D[y0:y1, x0:x1] = np.minimum(signed_distance_fast(mask[y0:y1, x0:x1]), np.float32(SIL_BAND_PX))
     if SIL_SMOOTH_SIGMA > 0:
         D = cv2.GaussianBlur(D, (SIL_SMOOTH_TAPS, SIL_SMOOTH_TAPS), SIL_SMOOTH_SIGMA,
                              borderType=cv2.BORDER_REPLICATE)
@@ -332,8 +430,197 @@ def visible_points(pts: eq.PointSet, labels: np.ndarray, depth: np.ndarray, K: n
     return eq.PointSet(out_p[:n], out_ref[:n], out_w[:n], starts, np.zeros((n, 2)))
 
 
+@dataclass
+class CoverageSet:
+    """Foreground pixels the model does not cover, each pulled by its nearest model pixel.
+
+    Attributes:
+        p_part: (N, 3) the nearest model pixel's point on its part (m).
+        q: (N, 2) the uncovered pixel (level pixels).
+        n: (N, 2) unit direction from the model pixel to ``q`` (level pixels).
+        part_start: (P + 1,) int64 grouping by part.
+    """
+
+    p_part: np.ndarray
+    q: np.ndarray
+    n: np.ndarray
+    part_start: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return int(self.part_start[-1])
+
+
+def coverage_points(labels: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+                    T_world_part: np.ndarray, active: np.ndarray, stride: int = 1,
+                    cap: int | None = None) -> CoverageSet:
+    """Coverage pairs of one view: every ``stride``-th foreground pixel outside the model's region,
+    with the nearest model pixel (its point on its part) that should move onto it.
+
+    Args:
+        labels, depth: the view's render at ``T_world_part`` (level 0).
+        mask: (H, W) bool foreground silhouette (level 0).
+        K: (3, 3) pinhole intrinsics (level 0).
+        stride: sample the uncovered pixels on the grid of level ``log2(stride)``; ``q`` and
+            ``n`` are in that level's pixels.
+        cap: at most this many pairs (evenly sub-sampled; default :data:`COVERAGE_CAP`).
+    """
+    P = T_world_part.shape[0]
+    cap = COVERAGE_CAP if cap is None else cap
+    empty = CoverageSet(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(P + 1, np.int64))
+    model = labels > 0
+    if not model.any():
+        return empty
+    off = stride // 2
+    grid = mask[off::stride, off::stride] & ~model[off::stride, off::stride]
+    gv, gu = np.nonzero(grid)
+    if len(gu) == 0:
+        return empty
+    if len(gu) > cap:
+        idx = np.linspace(0, len(gu) - 1, cap).round().astype(np.int64)
+        gv, gu = gv[idx], gu[idx]
+    qv, qu = off + stride * gv, off + stride * gu
+    # nearest model pixel, in the box around the model and the uncovered pixels
+    mvs, mus = np.nonzero(model.any(axis=1))[0], np.nonzero(model.any(axis=0))[0]
+    H, W = model.shape
+    y0 = max(0, min(int(mvs[0]), int(qv.min())) - 2)
+    y1 = min(H, max(int(mvs[-1]), int(qv.max())) + 3)
+    x0 = max(0, min(int(mus[0]), int(qu.min())) - 2)
+    x1 = min(W, max(int(mus[-1]), int(qu.max())) + 3)
+    sub = model[y0:y1, x0:x1]
+    _, lab = cv2.distanceTransformWithLabels((~sub).astype(np.uint8), cv2.DIST_L2, 5,
+                                             labelType=cv2.DIST_LABEL_PIXEL)
+    mv, mu = np.nonzero(sub)          # raster order = label order
+    k = lab[qv - y0, qu - x0].astype(np.int64) - 1
+    mv, mu = mv[k] + y0, mu[k] + x0
+    part = labels[mv, mu].astype(np.int64) - 1
+    ok = active[part] & (depth[mv, mu] > 0)
+    if not ok.all():
+        qv, qu, mv, mu, part = qv[ok], qu[ok], mv[ok], mu[ok], part[ok]
+    order = np.argsort(part, kind="stable")
+    qv, qu, mv, mu, part = qv[order], qu[order], mv[order], mu[order], part[order]
+    z = depth[mv, mu].astype(float)
+    p_cam = np.stack([(mu - K[0, 2]) / K[0, 0] * z, (mv - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    T_part_cam = np.linalg.inv(T_world_part[part]) @ T_world_cam
+    p_part = np.einsum("nij,nj->ni", T_part_cam[:, :3, :3], p_cam) + T_part_cam[:, :3, 3]
+    s = 1.0 / stride
+    q = np.stack([(qu + 0.5) * s - 0.5, (qv + 0.5) * s - 0.5], axis=1)
+    m = np.stack([(mu + 0.5) * s - 0.5, (mv + 0.5) * s - 0.5], axis=1)
+    d = q - m
+    n = d / np.maximum(np.linalg.norm(d, axis=1), 1e-9)[:, None]
+    starts = np.searchsorted(part, np.arange(P + 1)).astype(np.int64)
+    return CoverageSet(np.ascontiguousarray(p_part), np.ascontiguousarray(q), np.ascontiguousarray(n), starts)
+
+
+@njit(cache=True, fastmath=True, nogil=True)
+def _coverage_kernel(p_part, q, nrm, part_start, T_world_part, R_cw, t_cw, fx, fy, cx, cy, c, weight,
+                     do_matrix, M, vec, stats):
+    """Rows ``r = n . (q - proj(p))`` (level px), Huber ``c``, into the per-part blocks M (P,6,6), vec (P,6)."""
+    P = part_start.shape[0] - 1
+    n_valid = 0
+    ssr = 0.0
+    wssr = 0.0
+    wsum = 0.0
+    w6 = np.empty(6)
+    for j in range(P):
+        s0 = part_start[j]
+        s1 = part_start[j + 1]
+        if s1 <= s0:
+            continue
+        Rw = T_world_part[j]
+        Rc = np.empty((3, 3))
+        for a in range(3):
+            for b in range(3):
+                Rc[a, b] = R_cw[a, 0] * Rw[0, b] + R_cw[a, 1] * Rw[1, b] + R_cw[a, 2] * Rw[2, b]
+        tc = np.empty(3)
+        for a in range(3):
+            tc[a] = R_cw[a, 0] * Rw[0, 3] + R_cw[a, 1] * Rw[1, 3] + R_cw[a, 2] * Rw[2, 3] + t_cw[a]
+        for k in range(s0, s1):
+            px = p_part[k, 0]
+            py = p_part[k, 1]
+            pz = p_part[k, 2]
+            Z = Rc[2, 0] * px + Rc[2, 1] * py + Rc[2, 2] * pz + tc[2]
+            if Z <= 1e-3:
+                continue
+            iz = 1.0 / Z
+            X = Rc[0, 0] * px + Rc[0, 1] * py + Rc[0, 2] * pz + tc[0]
+            Y = Rc[1, 0] * px + Rc[1, 1] * py + Rc[1, 2] * pz + tc[1]
+            u = fx * X * iz + cx
+            v = fy * Y * iz + cy
+            r = nrm[k, 0] * (q[k, 0] - u) + nrm[k, 1] * (q[k, 1] - v)
+            n_valid += 1
+            ssr += r * r
+            ar = abs(r)
+            om = weight if ar <= c else weight * c / ar
+            wssr += om * r * r
+            wsum += om
+            if not do_matrix:
+                continue
+            gx = -nrm[k, 0]
+            gy = -nrm[k, 1]
+            ecx = gx * fx * iz
+            ecy = gy * fy * iz
+            ecz = -(gx * (u - cx) + gy * (v - cy)) * iz
+            e0 = R_cw[0, 0] * ecx + R_cw[1, 0] * ecy + R_cw[2, 0] * ecz
+            e1 = R_cw[0, 1] * ecx + R_cw[1, 1] * ecy + R_cw[2, 1] * ecz
+            e2 = R_cw[0, 2] * ecx + R_cw[1, 2] * ecy + R_cw[2, 2] * ecz
+            dx = Rw[0, 0] * px + Rw[0, 1] * py + Rw[0, 2] * pz
+            dy = Rw[1, 0] * px + Rw[1, 1] * py + Rw[1, 2] * pz
+            dz = Rw[2, 0] * px + Rw[2, 1] * py + Rw[2, 2] * pz
+            w6[0] = e0
+            w6[1] = e1
+            w6[2] = e2
+            w6[3] = dy * e2 - dz * e1
+            w6[4] = dz * e0 - dx * e2
+            w6[5] = dx * e1 - dy * e0
+            for a in range(6):
+                oa = om * w6[a]
+                vec[j, a] -= oa * r
+                for b in range(a, 6):
+                    M[j, a, b] += oa * w6[b]
+    stats[0] += part_start[P] - part_start[0]
+    stats[1] += n_valid
+    stats[2] += ssr
+    stats[3] += wssr
+    stats[4] += wsum
+
+
+def accumulate_coverage(ne: eq.NormalEquations, cov: CoverageSet, T_world_part: np.ndarray, T_cam_world: np.ndarray,
+                        K: np.ndarray, huber_c: float, weight: float = 1.0, do_matrix: bool = True) -> None:
+    """Add one view's coverage rows (see :func:`coverage_points`) to ``ne`` (``K`` of the pairs' level)."""
+    if cov.size == 0:
+        return
+    _coverage_kernel(cov.p_part, cov.q, cov.n, cov.part_start, np.ascontiguousarray(T_world_part),
+                     np.ascontiguousarray(T_cam_world[:3, :3]), np.ascontiguousarray(T_cam_world[:3, 3]),
+                     float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), float(huber_c), float(weight),
+                     bool(do_matrix), ne.M, ne.v, ne.stats)
+
+
 # ---------------------------------------------------------------------------
 # the terms in the tracker's system
+
+
+class CachedRenderer:
+    """A renderer whose last :data:`RENDER_CACHE` ``render_all`` results are kept: the renders at
+    the current estimate (the tracker's visibility mask, the silhouette outline, the key-frame
+    check, the next frame's reference render) are often at the very same pose."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.backend = getattr(inner, "backend", "")
+        self._cache: list = []
+
+    def render(self, T_world_part, i):
+        return self.inner.render(T_world_part, i)
+
+    def render_all(self, T_world_part):
+        T = np.asarray(T_world_part)
+        for k, (Tc, out) in enumerate(self._cache):
+            if np.array_equal(T, Tc):
+                return out
+        out = self.inner.render_all(T)
+        self._cache = ([(T.copy(), out)] + self._cache)[:RENDER_CACHE]
+        return out
 
 
 def _trans_info(ne: eq.NormalEquations) -> float:
@@ -373,11 +660,12 @@ class Anchors:
         template_photometric: > 0: per-part, per-view brightness gain/offset of the template
             comparison, damped by this fraction (see :func:`mvtrack.equations.accumulate`).
         masks: compute the foreground masks even without the silhouette term (key frames).
+        renderer: for the outline at the current estimate (:data:`SIL_RERENDER_LEVELS`).
     """
 
     def __init__(self, cameras, levels: int, n_parts: int, active: np.ndarray, silhouette_weight: float = 0.0,
                  template_weight: float = 0.0, foreground: Sequence[ForegroundModel] | None = None,
-                 template_photometric: float = 0.0, masks: bool = False):
+                 template_photometric: float = 0.0, masks: bool = False, renderer=None):
         self.cameras = list(cameras)
         self.levels = levels
         self.P = n_parts
@@ -387,6 +675,8 @@ class Anchors:
         self.tmpl_photo = float(template_photometric)
         self.foreground = list(foreground) if foreground is not None else None
         self.masks_on = foreground is not None and (self.sil_w > 0 or masks)
+        self.renderer = renderer
+        self._sil_level = None
         self._register = True
         self.times = {"silhouette": 0.0, "template": 0.0}
         if silhouette_weight > 0 and foreground is None:
@@ -400,6 +690,7 @@ class Anchors:
         self.ne_tmpl = eq.NormalEquations(n_parts, 1)
         self.frames: list = [None, None]   # [reference, next] per-frame data (SilhouetteFrame lists)
         self.sil_pts: list = []            # per view, per level outline PointSets (this frame)
+        self.cov_pts: list = []            # per view, per level CoverageSets (this frame)
         self.templates: list | None = None  # per view, per level registered template PointSets
         self.tmpl_pts: list = []           # per view, per level visible template PointSets (this frame)
         self.template_frame: int | None = None
@@ -441,7 +732,8 @@ class Anchors:
         for fg, view in zip(self.foreground, colour_views):
             if view.ndim == 2:   # a grey view: no colour model
                 view = np.repeat(view[:, :, None], 3, axis=2)
-            out.append(silhouette_frame(fg.mask(view), self.levels if self.silhouette_on else 0))
+            mask, box = clean_roi(fg.raw(view), fg.options, SIL_BAND_PX)
+            out.append(silhouette_frame(mask, self.levels if self.silhouette_on else 0, box))
         return out
 
     def load(self, data) -> None:
@@ -501,12 +793,18 @@ class Anchors:
             self.register_templates(T_ref, renders, ref_images)
             self._register = False
         self.reset_scales()
+        self._sil_level = None
         self.sil_pts = []
+        self.cov_pts = []
         if self.silhouette_on and self.next_frame is not None:
             for vi, (labels, depth) in enumerate(renders):
                 cam = self.cameras[vi]
                 self.sil_pts.append([outline_points(labels, depth, cam.K, self.T_world_cam[vi], T_ref, self.active,
                                                     2**lev * SIL_STRIDE) for lev in range(self.levels)])
+                mask = self.next_frame[vi].mask
+                self.cov_pts.append([coverage_points(labels, depth, mask, cam.K, self.T_world_cam[vi], T_ref,
+                                                     self.active, 2**lev) if COVERAGE_WEIGHT > 0 else None
+                                     for lev in range(self.levels)])
         self.tmpl_pts = []
         if self.template_on and self.templates is not None:
             for vi, (labels, depth) in enumerate(renders):
@@ -517,6 +815,32 @@ class Anchors:
             self.last[name] = TermStats()
         dt = time.perf_counter() - t0
         self.times["template" if self.template_on else "silhouette"] += dt
+
+    def gate_flow(self, pts) -> int:
+        """Flow points whose reference pixel is background in the reference frame's silhouette get
+        weight 0: their reference grey level is the (static) background's, which would hold a
+        wrongly placed limb where it is. ``pts``: per view, per level flow PointSets (changed in
+        place). Returns the number of points gated."""
+        ref = self.ref_frame
+        if not self.silhouette_on or ref is None or not FLOW_GATE:
+            return 0
+        n = 0
+        for vi, per in enumerate(pts):
+            if vi >= len(ref) or ref[vi] is None:
+                continue
+            keep = ref[vi].dilated
+            H, W = keep.shape
+            for lev, p in enumerate(per):
+                if p.n == 0:
+                    continue
+                s = 2**lev
+                u = np.clip(np.rint((p.uv_ref[:, 0] + 0.5) * s - 0.5).astype(np.int64), 0, W - 1)
+                v = np.clip(np.rint((p.uv_ref[:, 1] + 0.5) * s - 0.5).astype(np.int64), 0, H - 1)
+                off = ~keep[v, u]
+                if off.any():
+                    p.weight[off] = 0.0
+                    n += int(off.sum())
+        return n
 
     def _buf(self, key, n):
         b = self._resid.get(key)
@@ -529,12 +853,27 @@ class Anchors:
         """Add this level's absolute rows at the estimate ``T`` into ``ne`` (after the flow pass)."""
         if self.sil_pts:
             t0 = time.perf_counter()
+            if lev != self._sil_level:
+                self._sil_level = lev
+                if lev < SIL_RERENDER_LEVELS and self.renderer is not None:
+                    self._outline_at(T, lev)
             self._add_silhouette(ne, lev, T, do_matrix)
             self.times["silhouette"] += time.perf_counter() - t0
         if self.tmpl_pts:
             t0 = time.perf_counter()
             self._add_template(ne, lev, T, next_images, do_matrix)
             self.times["template"] += time.perf_counter() - t0
+
+    def _outline_at(self, T: np.ndarray, lev: int) -> None:
+        """Re-extract this level's outline points from a render at the estimate ``T``."""
+        renders = self.renderer.render_all(T)
+        for vi, (labels, depth) in enumerate(renders):
+            K = self.cameras[vi].K
+            self.sil_pts[vi][lev] = outline_points(labels, depth, K, self.T_world_cam[vi], T,
+                                                   self.active, 2**lev * SIL_STRIDE)
+            if COVERAGE_WEIGHT > 0:
+                self.cov_pts[vi][lev] = coverage_points(labels, depth, self.next_frame[vi].mask, K,
+                                                        self.T_world_cam[vi], T, self.active, 2**lev)
 
     def _add_silhouette(self, ne, lev, T, do_matrix):
         ns = self.ne_sil
@@ -549,6 +888,10 @@ class Anchors:
             pts.ref[:] = -OUTLINE_INSET_PX / 2**lev   # level pixels
             eq.accumulate(ns, pts, T, self.T_cam_world[vi], self.level_K[vi][lev], stacks[vi].stacks[lev],
                           eq.ROBUST_HUBER, SIL_HUBER_PX, self._buf(("s", vi), pts.n), do_matrix)
+            cov = self.cov_pts[vi][lev]
+            if cov is not None:
+                accumulate_coverage(ns, cov, T, self.T_cam_world[vi], self.level_K[vi][lev], SIL_HUBER_PX,
+                                    COVERAGE_WEIGHT, do_matrix)
         n = int(ns.stats[eq.STAT_VALID])
         self.last["silhouette"] = TermStats(n, ns.rms)
         if not do_matrix or n == 0:

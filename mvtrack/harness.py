@@ -56,12 +56,14 @@ class Scenario:
     frames: int | None = None
     seed: int = 1
     codec: str = "ffv1"
+    blur: int = BLUR
+    noise: float = NOISE
 
     def sim_options(self):
         from .simulate import SimOptions
 
-        return SimOptions(motion=self.motion, n_frames=self.frames, fps=self.fps, seed=self.seed, blur=BLUR,
-                          noise=NOISE, calibration="none", codec=self.codec)
+        return SimOptions(motion=self.motion, n_frames=self.frames, fps=self.fps, seed=self.seed, blur=self.blur,
+                          noise=self.noise, calibration="none", codec=self.codec)
 
 
 #: The fast motions of the issue (kicks, punches, spins at 60-120 frames/s).
@@ -94,9 +96,7 @@ def configurations(defaults=None) -> dict:
 
 
 def _settings_key(sc: Scenario) -> dict:
-    d = asdict(sc)
-    d.update(blur=BLUR, noise=NOISE)
-    return d
+    return asdict(sc)
 
 
 def ensure_recording(sc: Scenario, root: str = DEFAULT_DATA) -> str:
@@ -162,6 +162,7 @@ class Recording:
     truth: list
     init_T: np.ndarray
     backgrounds: dict = field(default_factory=dict)
+    first_frame: int = 0      # frame index of frames[0] (the truth's numbering)
 
 
 def load_recording(folder: str, max_frames: int | None = None) -> Recording:
@@ -236,7 +237,7 @@ def run(rec: Recording, options, name: str = "", background: str = "clip", frame
     vid = rec.frames if frames is None else rec.frames[:frames]
     bgs = backgrounds(rec, background) if (options.silhouette or options.refit) else None
     sink = _ListSink()
-    summ = track(rec.rig, rec.body, vid, rec.init_T, options, sink, backgrounds=bgs)
+    summ = track(rec.rig, rec.body, vid, rec.init_T, options, sink, backgrounds=bgs, first_frame=rec.first_frame)
     ev = evaluate(rec.body, sink.frames, rec.truth[: len(vid)])
     return Run(name, np.array([f.frame for f in ev.frames]), np.array([f.joint_mean_mm for f in ev.frames]),
                np.array([f.joint_max_mm for f in ev.frames]), [f.status for f in ev.frames], summ.seconds,

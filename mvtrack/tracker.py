@@ -343,13 +343,14 @@ class Tracker:
         #: the absolute terms (issue 10), None when all are off
         self.anchors = None
         if options.silhouette or options.template or options.refit:
-            from .anchors import Anchors, foreground_models
+            from .anchors import Anchors, CachedRenderer, foreground_models
 
             fg = foreground_models(backgrounds, self.undistort) if backgrounds is not None else None
+            self.renderer = CachedRenderer(self.renderer)  # renders at one pose are shared by the terms
             self.anchors = Anchors(self.cameras, self.levels, len(body.parts), self.cols.active,
                                    options.silhouette_weight if options.silhouette else 0.0,
                                    options.template_weight if options.template else 0.0, fg,
-                                   masks=options.refit)
+                                   masks=options.refit, renderer=self.renderer)
         #: the key-frame policy (silhouette checks, re-fits, template refreshes); set by track()
         self.keyframes = None
 
@@ -542,6 +543,7 @@ class Tracker:
         anchors = self.anchors
         if anchors is not None:
             anchors.begin(T_ref, renders, self.skip, self.ref_images)
+            anchors.gate_flow(pts)
         t_build = time.perf_counter() - t0
         t_solve = 0.0
         ne = self.ne

@@ -1,0 +1,101 @@
+"""Anchoring the increments (issue 10) on a short simulated fast motion, end to end.
+
+A simulated spinning kick at 120 frames/s (4 views of 320x240, textured subject in a
+textured room, sensor noise), tracked from an initial pose a few centimetres and
+degrees off, as fit-init gives one: the plain increments keep that error (they only
+see frame-to-frame motion), the absolute terms remove it. A garbage frame loses the
+track; without key frames it stays lost, with them a re-fit recovers it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from mvtrack import harness as H
+from mvtrack.kinematics import pose_from_world
+from mvtrack.tracker import PoseMath, TrackOptions
+
+FRAMES = 48
+#: The tracker with the absolute terms (the defaults once measured).
+ON = replace(TrackOptions(), template=True, refit=True)
+OFF = replace(TrackOptions(), silhouette=False, template=False, refit=False)
+
+
+@pytest.fixture(scope="module")
+def rec(tmp_path_factory):
+    root = tmp_path_factory.mktemp("drift")
+    sc = H.Scenario("spin", "spin", 120.0, FRAMES + 40, seed=2, blur=1)
+    folder = H.ensure_recording(sc, str(root))
+    r = H.load_recording(folder)
+    # frames 40.. (mid-spin, fast) and an initial pose off as a fit would leave it
+    r.frames, r.truth, r.first_frame = r.frames[40:], r.truth[40:], 40
+    body = r.body
+    pm = PoseMath(body)
+    rng = np.random.default_rng(7)
+    d = np.zeros(body.layout.n)
+    for part, ang in (("upper_arm_r", 0.2), ("forearm_l", 0.3), ("thigh_l", 0.12), ("chest", 0.06)):
+        sl = body.layout.part_slice(body.names.index(part))
+        d[sl] = rng.normal(0, ang, sl.stop - sl.start)
+    d[:3] = [0.03, -0.02, 0.01]
+    r.init_T = pm.fk(pm.apply(pose_from_world(body, r.truth[0].T_array(body)), d))
+    return r
+
+
+def test_absolute_terms_remove_an_initial_error_the_increments_keep(rec):
+    plain = H.run(rec, OFF, "terms off")
+    anchored = H.run(rec, ON, "defaults")
+    e_off, e_on = plain.joint_mean_mm, anchored.joint_mean_mm
+    assert e_off[0] > 30 and e_on[0] == e_off[0]          # the same start, some 4 cm off
+    assert np.mean(e_off) > 25.0                           # the increments keep the error
+    assert np.mean(e_on) < 20.0                            # the absolute terms remove it ...
+    assert np.mean(e_on[-16:]) < 12.0                      # ... and keep it away
+    assert np.mean(e_off) > 2.0 * np.mean(e_on), (np.mean(e_off), np.mean(e_on))
+    assert all(s == "ok" for s in anchored.status)
+
+
+def test_refit_recovers_a_lost_track(rec):
+    """Frames 10-11 are noise: not ok; the plain tracker stays 'lost' to the end (a frame-to-frame
+    residual cannot tell a re-acquired body), the key-frame re-fit brings the track back (ok,
+    flagged refit)."""
+    bad = replace(rec)
+    rng = np.random.default_rng(3)
+    frames = list(rec.frames)
+    for k in (10, 11):
+        frames[k] = [rng.integers(0, 256, v.shape, dtype=np.uint8) for v in frames[k]]
+    bad.frames = frames
+    bad.backgrounds = rec.backgrounds
+    bad.init_T = rec.truth[0].T_array(rec.body)
+    sink_off = _track(bad, OFF)
+    sink_on = _track(bad, ON)
+    st_off = [f.status for f in sink_off]
+    st_on = [f.status for f in sink_on]
+    assert st_off[10] != "ok" and st_on[10] != "ok" and st_on[11] != "ok"
+    assert all(s != "ok" for s in st_off[10:])             # lost until recovered: never, here
+    back = [k for k in range(12, len(st_on)) if st_on[k] == "ok"]
+    assert back and back[0] <= 15, st_on[:20]
+    assert "refit" in sink_on[back[0]].extra["flags"]
+    assert all(s == "ok" for s in st_on[back[0]:])
+
+
+def _track(rec, options):
+    from mvtrack.tracker import track
+
+    sink = H._ListSink()
+    track(rec.rig, rec.body, rec.frames, rec.init_T, options, sink, backgrounds=H.backgrounds(rec, "clip"),
+          first_frame=rec.first_frame)
+    return sink.frames
+
+
+def test_harness_plot_and_table(tmp_path):
+    runs = [H.Run(name, np.arange(50), 5 + k * np.linspace(0, 196, 50), 10 + k * np.linspace(0, 400, 50),
+                  ["ok"] * 50, 1.0, 50.0, {}) for k, name in enumerate(["on", "off"])]
+    out = tmp_path / "drift.png"
+    H.plot([("a recording", runs)], str(out))
+    assert out.stat().st_size > 10_000
+    s = runs[1].summary(last=10)
+    assert s["frames_to_loss"] == 24 and s["frames_over_100mm"] == 26 and s["mean_last10_mm"] > 150
+    table = H.format_table([("rec", r.name, r.summary()) for r in runs])
+    assert table.count("\n") == 3 and "frames_to_loss" in table
