@@ -32,11 +32,12 @@ where a part is hidden: a group whose typical residual is far above that of
 the same part in the other views is down-weighted. The fit runs coarse to fine
 on an image pyramid: at the coarsest level the limbs with the trunk (root and
 the root's branching children) held at the guess, then everything; at half
-size a random search over each limb's joints and left/right swaps, scored by
-the silhouette XOR and the joint limits, escapes the local minima of the smooth
-cost (a limb inside the trunk's silhouette, legs crossed the wrong way), then
-everything again; at full size last. Soft joint limits keep knees and elbows
-bending the way they can.
+size a search over each limb (its segments pointed all around their joints,
+random joint angles, left/right swaps), scored by the silhouette XOR, the joint
+limits and the photo-consistency of the views, escapes the local minima of the
+smooth cost (a limb inside the trunk's silhouette, legs crossed the wrong way),
+then everything again; the same at full size. Soft joint limits keep knees and
+elbows bending the way they can.
 
 Optionally the body's overall size and the lengths of paired limbs are fitted
 as well (:func:`scale_body`), for a body model that is only an approximation
@@ -63,7 +64,7 @@ from .camera import Camera
 from .errors import TrackingError
 from .imageops import level_camera
 from .kinematics import Pose, apply_increment, forward_kinematics
-from .rotations import exp_so3
+from .rotations import exp_so3, rot_y, rot_z
 from .silhouette import iou, signed_distance
 
 log = logging.getLogger(__name__)
@@ -140,6 +141,8 @@ MAX_BODY_STEP = 0.05
 #: each axis of the joints they move.
 SEARCH_CANDIDATES = 16
 SEARCH_SIGMA = 0.5
+#: Directions tried for the distal segment of each hinged limb (forearm, shin).
+SEARCH_DIRECTIONS = 48
 #: ... and candidates drawn anywhere in the joint's range (see ``_candidate_rotation``),
 #: with this largest rotation (rad) about each axis of a joint without limits.
 SEARCH_GLOBAL_CANDIDATES = 8
@@ -176,14 +179,20 @@ PHOTO_WEIGHT = 0.5
 #: The limb search skips the photo term of a candidate that could not win even if
 #: its photo term were this fraction below the best one's.
 PHOTO_MAX_GAIN = 0.25
+#: At full resolution the photo term samples every PHOTO_STRIDE_FULL-th pixel.
+PHOTO_STRIDE_FULL = 2
+#: Rounds of a limb search at full resolution (renders cost 4x those at half size).
+FULL_SEARCH_ROUNDS = 1
 #: Iterations per stage, by name.
 DEFAULT_ITERATIONS = {"torso": 10, "limbs": 10, "all": 12, "body": 12, "search": 2}
 #: Stages run at each level by default (coarsest level first). The trunk is held
 #: at the guess while the limbs find their silhouettes, then everything moves:
 #: measured on simulated first frames from a standing guess, a trunk-first stage
 #: let the still misplaced limbs drag the trunk off (a bent knee tilted the
-#: abdomen by 20 degrees) and doubled the median joint error.
-DEFAULT_SCHEDULE = (("limbs", "all"), ("search", "all"), ("all",))
+#: abdomen by 20 degrees) and doubled the median joint error. The limb search
+#: runs again at full size (one round), where a forearm against the trunk is
+#: wide enough to tell (on the shipped pitch sample: 63 -> 10 mm).
+DEFAULT_SCHEDULE = (("limbs", "all"), ("search", "all"), ("search", "all"))
 
 
 @dataclass(frozen=True)
@@ -636,37 +645,42 @@ def photo_inconsistency(cameras: Sequence[Camera], images: Sequence[np.ndarray],
         cameras: pinhole cameras of the images; images: (h, w, 3) float32 views;
         renders: per view (labels, depth) of the pose.
     """
-    tot = 0.0
-    n = 0
+    src_view, pts, cols, parts = [], [], [], []
     for a, (cam_a, (lab_a, dep_a)) in enumerate(zip(cameras, renders)):
         v, u = np.nonzero(lab_a[::stride, ::stride])
         if len(u) == 0:
             continue
         v, u = v * stride, u * stride
         _, p_world = _points_from_pixels(cam_a, u.astype(float), v.astype(float), dep_a[v, u].astype(float))
-        col_a = images[a][v, u]
-        part_a = lab_a[v, u]
-        for b, (cam_b, (lab_b, dep_b)) in enumerate(zip(cameras, renders)):
-            if b == a:
-                continue
-            p_cam = cam_b.world_to_cam(p_world)
-            z = p_cam[:, 2]
-            ok = z > 1e-6
-            ub = np.full(len(z), -1)
-            vb = np.full(len(z), -1)
-            K = cam_b.K
-            ub[ok] = np.round(K[0, 0] * p_cam[ok, 0] / z[ok] + K[0, 1] * p_cam[ok, 1] / z[ok] + K[0, 2]).astype(int)
-            vb[ok] = np.round(K[1, 1] * p_cam[ok, 1] / z[ok] + K[1, 2]).astype(int)
-            h, w = lab_b.shape
-            ok &= (ub >= 0) & (ub < w) & (vb >= 0) & (vb < h)
-            idx = np.flatnonzero(ok)
-            ok2 = (lab_b[vb[idx], ub[idx]] == part_a[idx]) & (np.abs(dep_b[vb[idx], ub[idx]] - z[idx]) < depth_tol)
-            idx = idx[ok2]
-            if len(idx) == 0:
-                continue
-            d = np.linalg.norm(images[b][vb[idx], ub[idx]] - col_a[idx], axis=1)
-            tot += float(np.sum(np.minimum(d, PHOTO_CAP))) / PHOTO_CAP
-            n += len(idx)
+        src_view.append(np.full(len(u), a))
+        pts.append(p_world)
+        cols.append(images[a][v, u])
+        parts.append(lab_a[v, u])
+    if not pts:
+        return 1.0, 0
+    src_view, pts, cols, parts = (np.concatenate(x) for x in (src_view, pts, cols, parts))
+    tot = 0.0
+    n = 0
+    for b, (cam_b, (lab_b, dep_b)) in enumerate(zip(cameras, renders)):
+        sel = np.flatnonzero(src_view != b)
+        p_cam = cam_b.world_to_cam(pts[sel])
+        z = p_cam[:, 2]
+        front = z > 1e-6
+        sel, p_cam, z = sel[front], p_cam[front], z[front]
+        K = cam_b.K
+        x, y = p_cam[:, 0] / z, p_cam[:, 1] / z
+        ub = np.round(K[0, 0] * x + K[0, 1] * y + K[0, 2]).astype(np.int64)
+        vb = np.round(K[1, 1] * y + K[1, 2]).astype(np.int64)
+        h, w = lab_b.shape
+        inside = (ub >= 0) & (ub < w) & (vb >= 0) & (vb < h)
+        sel, ub, vb, z = sel[inside], ub[inside], vb[inside], z[inside]
+        seen = (lab_b[vb, ub] == parts[sel]) & (np.abs(dep_b[vb, ub] - z) < depth_tol)
+        sel, ub, vb = sel[seen], ub[seen], vb[seen]
+        if len(sel) == 0:
+            continue
+        d = np.linalg.norm(images[b][vb, ub] - cols[sel], axis=1)
+        tot += float(np.sum(np.minimum(d, PHOTO_CAP))) / PHOTO_CAP
+        n += len(sel)
     return (tot / n if n else 1.0), n
 
 
@@ -1079,6 +1093,15 @@ def joint_prior(body: Body, pose: Pose, twist_factor: float = TWIST_PRIOR_FACTOR
     return cost, g, H
 
 
+def _sphere_directions(n: int) -> np.ndarray:
+    """(n, 3) unit vectors spread evenly over the sphere (Fibonacci lattice)."""
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    r = np.sqrt(1.0 - z * z)
+    a = np.pi * (3.0 - np.sqrt(5.0)) * k
+    return np.stack([r * np.cos(a), r * np.sin(a), z], 1)
+
+
 def default_torso(body: Body) -> tuple[str, ...]:
     """The root and those of its children that branch (abdomen, chest, waist by default)."""
     par = body.parent_index
@@ -1210,6 +1233,67 @@ class _Fitter:
         w[dofs] = rng.uniform(lo[dofs], hi[dofs])
         return exp_so3(w)
 
+    def hinged_pairs(self) -> list[tuple[int, int, float]]:
+        """(proximal, distal, flexion sign) of limbs whose distal joint is a hinge about its y axis.
+
+        A hinge: the distal part's limits allow a wide ry range of one sign
+        (elbow: forwards, negative; knee: backwards, positive) and little rx.
+        """
+        out = []
+        par = self.body.parent_index
+        for chain in self.limb_chains():
+            for d in chain:
+                p = int(par[d])
+                if p < 0 or self.torso[p]:
+                    continue
+                lo, hi = self.limits[d, :, 0], self.limits[d, :, 1]
+                if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+                    continue
+                if hi[1] - lo[1] > np.radians(90) and hi[0] - lo[0] < np.radians(60):
+                    out.append((p, d, 1.0 if hi[1] > -lo[1] else -1.0))
+        return out
+
+    def _point_segment(self, pose: Pose, j: int, u: np.ndarray) -> Pose:
+        """The pose with part j's long axis (its -z, the bone) turned onto world ``u``
+        by the shortest rotation (children follow)."""
+        T = forward_kinematics(self.body, pose)
+        d = -T[j, :3, 2]
+        axis = np.cross(d, u)
+        sn, cs = float(np.linalg.norm(axis)), float(np.dot(d, u))
+        if sn < 1e-9:
+            if cs > 0:
+                return pose
+            axis = T[j, :3, 0]
+            sn = 1.0
+        w_world = axis / sn * np.arctan2(sn, cs)
+        cand = pose.copy()
+        # a world rotation of part j: R_world_j' = exp(w) R_world_j, i.e. R_local' = R_local exp(R_world_j^T w)
+        cand.R_local[j] = pose.R_local[j] @ exp_so3(T[j, :3, :3].T @ w_world)
+        return cand
+
+    def _point_hinge(self, pose: Pose, prox: int, dist: int, sign: float, u: np.ndarray) -> Pose | None:
+        """The pose with the distal segment of a hinged limb pointing along world ``u``.
+
+        The proximal part turns about its own long (z) axis so that ``u`` lies in
+        its flexion plane, and the hinge bends to reach ``u``; the proximal
+        direction is kept. None when the hinge's limits cannot reach ``u``.
+        """
+        T = forward_kinematics(self.body, pose)
+        q = T[prox, :3, :3].T @ u                       # target in the proximal frame
+        rxy = float(np.hypot(q[0], q[1]))
+        alpha = float(np.arctan2(q[1], q[0]))
+        # distal bone direction Ry(phi) (0, 0, -1) = (-sin phi, 0, -cos phi); its x must
+        # point to the flexion side: x = -sign * rxy after turning by tau
+        tau = alpha if sign < 0 else alpha + np.pi
+        phi = float(np.arctan2(sign * rxy, -q[2]))
+        lo, hi = self.limits[dist, 1]
+        if not lo <= phi <= hi:
+            return None
+        cand = pose.copy()
+        cand.R_local[prox] = pose.R_local[prox] @ rot_z(tau)
+        cand.R_local[dist] = rot_y(phi)
+        return cand
+
     def mirrored_chains(self) -> list[tuple[list[int], list[int]]]:
         """Pairs of limb chains whose part names differ only by ``_l`` / ``_r``."""
         chains = {tuple(self.body.names[j] for j in c): c for c in self.limb_chains()}
@@ -1257,7 +1341,8 @@ class _Fitter:
             if use_photo:
                 if photo_pairs[0] and total + (1.0 - PHOTO_MAX_GAIN) * best_photo[0] >= bound:
                     return total + (1.0 - PHOTO_MAX_GAIN) * best_photo[0]
-                mean, pairs = photo_inconsistency(lcams, [lv.image for lv in lviews], renders)
+                mean, pairs = photo_inconsistency(lcams, [lv.image for lv in lviews], renders,
+                                                  stride=PHOTO_STRIDE_FULL if level == 0 else 1)
                 if photo_pairs[0] == 0:
                     photo_pairs[0] = max(pairs, 1)        # the scale: pairs at the start pose
                 photo = opt.photo_weight * photo_pairs[0] * mean
@@ -1281,6 +1366,23 @@ class _Fitter:
                 n_eval += 1
                 if s < best:
                     best, self.pose = s, cand
+            # hinged limbs: the proximal, then the distal segment pointed in directions
+            # all around its joint
+            for prox, dist, sign in self.hinged_pairs():
+                for u in _sphere_directions(SEARCH_DIRECTIONS):
+                    cand = self._point_segment(self.pose, prox, u)
+                    s = score(cand, best)
+                    n_eval += 1
+                    if s < best:
+                        best, self.pose = s, cand
+                for u in _sphere_directions(SEARCH_DIRECTIONS):
+                    cand = self._point_hinge(self.pose, prox, dist, sign, u)
+                    if cand is None:
+                        continue
+                    s = score(cand, best)
+                    n_eval += 1
+                    if s < best:
+                        best, self.pose = s, cand
             for chain in self.limb_chains():
                 # candidates: each joint of the chain alone (proximal first), then the whole chain
                 for subset in [[j] for j in chain] + ([chain] if len(chain) > 1 else []):
@@ -1309,7 +1411,7 @@ class _Fitter:
         """Levenberg-Marquardt on one stage's dofs; every trial step re-renders all views."""
         opt = self.options
         if stage == "search":
-            self.search_limbs(level, lviews, max_iter, self.rng)
+            self.search_limbs(level, lviews, max_iter if level > 0 else min(max_iter, FULL_SEARCH_ROUNDS), self.rng)
             return
         with_body = stage == "body"
         cols = self._columns(stage)
