@@ -165,8 +165,11 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
     --preset; with none of them the position comes from the silhouettes and
     the heading is searched), all motion parameters are refined against the
     foreground silhouettes of every view (background subtraction), coarse to
-    fine, trunk before limbs. The per-view silhouette IoU before and after is
-    printed on stdout; the pose is written to -o.
+    fine, with a search over each limb's joints. The per-view silhouette IoU
+    before and after is printed on stdout (stderr with -o -); the pose is
+    written to -o, its status 'poor_fit' when the mean IoU stays below 0.7.
+    Give --background (a clip or image of the empty scene) when the subject
+    barely moves: the temporal median of the video then still shows it.
     """
     import cv2
 
