@@ -834,13 +834,13 @@ def _view_terms(i: int, lv: _LevelView, labels: np.ndarray, depth: np.ndarray, n
                                     (x0, y0), border)
     # edges: occluding contours inside the silhouette against image edges
     if use_edges and lv.edge_dt is not None:
-        lab = labels.astype(np.int32)
-        dep = np.where(model, depth, np.inf)
-        occl = np.zeros_like(model)
+        lab = labels.astype(np.int32)            # full view (the box above is for the silhouettes)
+        dep = np.where(full_model, depth, np.inf)
+        occl = np.zeros_like(full_model)
         for dv, du in ((0, 1), (1, 0), (0, -1), (-1, 0)):
             nb_lab = np.roll(lab, (-dv, -du), axis=(0, 1))
             nb_dep = np.roll(dep, (-dv, -du), axis=(0, 1))
-            occl |= model & (nb_lab > 0) & (nb_lab != lab) & (nb_dep > depth + DEPTH_JUMP)
+            occl |= full_model & (nb_lab > 0) & (nb_lab != lab) & (nb_dep > depth + DEPTH_JUMP)
         occl[0, :] = occl[-1, :] = False
         occl[:, 0] = occl[:, -1] = False
         ev, eu = np.nonzero(occl)

@@ -319,6 +319,16 @@ def test_refine_from_a_close_estimate(body, cams):
     assert mean_joint_error(body, res.T_world_part, forward_kinematics(body, truth)) < 0.01
 
 
+def test_edge_term(body, cams):
+    """The optional edge term (occluding contours against image edges) runs and keeps a close fit."""
+    rng = np.random.default_rng(6)
+    truth = walking_pose(body, rng)
+    views, bgs = render_views(body, cams, truth, rng)
+    res = fit_pose(cams, body, masks_of(views, bgs), perturbed(truth, rng, 0.03, 4.0),
+                   FitOptions.refine(edge_weight=0.5), views=views)
+    assert mean_joint_error(body, res.T_world_part, forward_kinematics(body, truth)) < MAX_MEAN_JOINT_ERROR
+
+
 def test_heading_search(body, cams):
     """No heading given: the searched start, after its coarse fit, faces the right way."""
     from mvtrack.motions import root_heading
