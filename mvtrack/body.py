@@ -21,7 +21,6 @@ from functools import cached_property
 import numpy as np
 import yaml
 
-from .errors import ConfigError
 from .fileio import atomic_write_text
 from .schema import Node, load_yaml, parse_yaml
 

@@ -15,7 +15,6 @@ import numpy as np
 
 from .body import Body
 from .errors import InputError
-from .kinematics import markers_world
 
 #: Markers closer than this (m) to their part's origin are joint markers, not distal ones.
 DISTAL_MIN_OFFSET = 0.01

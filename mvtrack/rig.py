@@ -9,7 +9,6 @@ import numpy as np
 import yaml
 
 from .camera import Camera
-from .errors import ConfigError
 from .fileio import atomic_write_text
 from .schema import Node, load_yaml, parse_yaml
 

@@ -490,13 +490,9 @@ def test_cli_errors(recording, tmp_path):
 
 def test_cli_on_the_shipped_sample(body, tmp_path):
     """make demo's step: the pitch sample from its rough guess (standing, position and heading)."""
-    import os
-
     from mvtrack.posefile import read_single_pose
 
     sample = "data_samples"
-    if not os.path.exists(os.path.join(sample, "video.avi")):
-        pytest.skip("no shipped sample in this checkout")
     out = tmp_path / "init.jsonl"
     r = run_cli(["fit-init", f"{sample}/rig.yaml", f"{sample}/video.avi", "--body", "configs/body_default.yaml",
                  "--guess", f"{sample}/guess.yaml", "--background", f"{sample}/background.avi", "--json",

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 
@@ -414,8 +413,6 @@ def test_non_finite_numbers_on_the_command_line(cap, tmp_path):
 
 
 def test_fit_init_bad_inputs(cap, tmp_path):
-    if "fit-init" not in main.commands:
-        pytest.skip("no fit-init command yet")
     out = tmp_path / "o" / "init.jsonl"
     args = ["fit-init", cap["rig"], *cap["videos"], "--body", cap["body"], "-o", out]
     bad_rig = write(tmp_path, "rig.yaml", "fps: [30\n")
@@ -434,8 +431,6 @@ def test_fit_init_bad_inputs(cap, tmp_path):
 
 
 def test_calibrate_bad_inputs(cap, tmp_path):
-    if "calibrate" not in main.commands:
-        pytest.skip("no calibrate command yet")
     out = tmp_path / "o" / "rig.yaml"
     board = "kind: chessboard\ninner_corners: [9, 6]\n"
     cases = [

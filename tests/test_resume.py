@@ -9,7 +9,6 @@ key of every line but the wall-clock ``timings``).
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys

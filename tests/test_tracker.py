@@ -200,7 +200,7 @@ def _track_eval(body, cams, Ts, video, fps, options=TrackOptions()):
 @pytest.mark.slow
 def test_paper_3_2_single_view_error_is_3x_the_two_view_error():
     """The right arm lifts towards camera 1 (2 parameters): camera 1 alone vs cameras 1 + 2 (side view)."""
-    motions = pytest.importorskip("mvtrack.motions")
+    from mvtrack import motions
     from mvtrack.body import load_default_body
 
     full = load_default_body()
@@ -220,7 +220,7 @@ def test_paper_3_2_single_view_error_is_3x_the_two_view_error():
 @pytest.mark.slow
 def test_paper_3_3_pitch_from_four_views():
     """The simulated pitch, all 39 parameters, 4 views of 320x240 (a 640x480 quad): < 20 mm, no frame lost."""
-    motions = pytest.importorskip("mvtrack.motions")
+    from mvtrack import motions
     from mvtrack.body import load_default_body
 
     body = load_default_body()
@@ -237,7 +237,7 @@ def test_paper_3_3_pitch_from_four_views():
 @pytest.mark.slow
 def test_500_frame_walk_is_tracked_to_the_end():
     """The paper's longest sequence: 500 frames of walking, 4 views, every frame written and tracked."""
-    motions = pytest.importorskip("mvtrack.motions")
+    from mvtrack import motions
     from mvtrack.body import load_default_body
 
     body = load_default_body()
@@ -256,7 +256,6 @@ def test_500_frame_walk_is_tracked_to_the_end():
 
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory):
-    pytest.importorskip("mvtrack.simulate")
     made = {}
 
     def make(motion, *args):

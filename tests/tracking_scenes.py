@@ -173,7 +173,7 @@ def wave_motion(body, n_frames, speed=1.0, seed=0):
 
     Returns a list of Pose (frame 0 at a bent, asymmetric pose).
     """
-    from mvtrack.kinematics import Pose, apply_increment, rest_pose
+    from mvtrack.kinematics import apply_increment, rest_pose
 
     rng = np.random.default_rng(seed)
     lay = body.layout

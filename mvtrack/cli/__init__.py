@@ -22,7 +22,7 @@ log = logging.getLogger("mvtrack")
 
 #: Command modules, in ``--help`` order.
 COMMAND_MODULES = ("simulate", "calibrate", "fit_init", "track", "evaluate", "export",
-                   "overlay", "plot", "render")
+                   "overlay", "plot")
 
 
 class _State:
@@ -96,8 +96,4 @@ def command(name: str, **kw):
 
 
 for _mod in COMMAND_MODULES:
-    try:
-        importlib.import_module(f"{__name__}.{_mod}")
-    except ModuleNotFoundError as _exc:  # a command module not written yet
-        if _exc.name != f"{__name__}.{_mod}":
-            raise
+    importlib.import_module(f"{__name__}.{_mod}")
