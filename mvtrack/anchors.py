@@ -73,6 +73,11 @@ COVERAGE_CAP = 1500
 #: left out of the flow equations (their reference is the static background, which pins a limb).
 FLOW_GATE = True
 FLOW_GATE_PX = 1
+#: Outline points deeper than this (level px) inside the foreground do not pull (see
+#: :func:`_outline_acc_kernel`); coverage pairs farther apart than COVERAGE_CUT_PX (level px) neither:
+#: the silhouette term corrects a few pixels of each level (coarse to fine), the key-frame re-fit the rest.
+SIL_INSIDE_CUT_PX = 6.0
+COVERAGE_CUT_PX = 8.0
 #: Renders kept by :class:`CachedRenderer`.
 RENDER_CACHE = 2
 #: The outline is re-extracted from a render at the current estimate at the start of the finest
@@ -513,9 +518,10 @@ def coverage_points(labels: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: 
 
 
 @njit(cache=True, fastmath=True, nogil=True)
-def _coverage_kernel(p_part, q, nrm, part_start, T_world_part, R_cw, t_cw, fx, fy, cx, cy, c, weight,
+def _coverage_kernel(p_part, q, nrm, part_start, T_world_part, R_cw, t_cw, fx, fy, cx, cy, c, cutoff, weight,
                      do_matrix, M, vec, stats):
-    """Rows ``r = n . (q - proj(p))`` (level px), Huber ``c``, into the per-part blocks M (P,6,6), vec (P,6)."""
+    """Rows ``r = n . (q - proj(p))`` (level px), Huber ``c``, none beyond ``cutoff``, into the
+    per-part blocks M (P,6,6), vec (P,6)."""
     P = part_start.shape[0] - 1
     n_valid = 0
     ssr = 0.0
@@ -551,6 +557,8 @@ def _coverage_kernel(p_part, q, nrm, part_start, T_world_part, R_cw, t_cw, fx, f
             n_valid += 1
             ssr += r * r
             ar = abs(r)
+            if ar > cutoff:     # too far to be this model pixel's: left to the key-frame re-fit
+                continue
             om = weight if ar <= c else weight * c / ar
             wssr += om * r * r
             wsum += om
@@ -586,14 +594,126 @@ def _coverage_kernel(p_part, q, nrm, part_start, T_world_part, R_cw, t_cw, fx, f
 
 
 def accumulate_coverage(ne: eq.NormalEquations, cov: CoverageSet, T_world_part: np.ndarray, T_cam_world: np.ndarray,
-                        K: np.ndarray, huber_c: float, weight: float = 1.0, do_matrix: bool = True) -> None:
-    """Add one view's coverage rows (see :func:`coverage_points`) to ``ne`` (``K`` of the pairs' level)."""
+                        K: np.ndarray, huber_c: float, weight: float = 1.0, do_matrix: bool = True,
+                        cutoff: float = np.inf) -> None:
+    """Add one view's coverage rows (see :func:`coverage_points`) to ``ne`` (``K`` of the pairs' level);
+    pairs farther than ``cutoff`` (level px) are left out."""
     if cov.size == 0:
         return
     _coverage_kernel(cov.p_part, cov.q, cov.n, cov.part_start, np.ascontiguousarray(T_world_part),
                      np.ascontiguousarray(T_cam_world[:3, :3]), np.ascontiguousarray(T_cam_world[:3, 3]),
-                     float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), float(huber_c), float(weight),
-                     bool(do_matrix), ne.M, ne.v, ne.stats)
+                     float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), float(huber_c), float(cutoff),
+                     float(weight), bool(do_matrix), ne.M, ne.v, ne.stats)
+
+
+@njit(cache=True, fastmath=True, nogil=True)
+def _outline_acc_kernel(p_part, ref, part_start, T_world_part, R_cw, t_cw, fx, fy, cx, cy, stack, c, inside_cut,
+                        do_matrix, M, vec, stats, resid):
+    """Outline rows ``r = D(proj(p)) - ref``: Huber ``c`` outside the silhouette (r > 0: the model covers
+    background, always wrong); inside, none beyond ``inside_cut`` (a model outline deep inside the
+    foreground is next to something the model does not explain, not a pull to trust)."""
+    h = stack.shape[0]
+    w = stack.shape[1]
+    umax = w - 1.0
+    vmax = h - 1.0
+    P = part_start.shape[0] - 1
+    n_valid = 0
+    ssr = 0.0
+    wssr = 0.0
+    wsum = 0.0
+    w6 = np.empty(6)
+    for j in range(P):
+        s0 = part_start[j]
+        s1 = part_start[j + 1]
+        if s1 <= s0:
+            continue
+        Rw = T_world_part[j]
+        Rc = np.empty((3, 3))
+        for a in range(3):
+            for b in range(3):
+                Rc[a, b] = R_cw[a, 0] * Rw[0, b] + R_cw[a, 1] * Rw[1, b] + R_cw[a, 2] * Rw[2, b]
+        tc = np.empty(3)
+        for a in range(3):
+            tc[a] = R_cw[a, 0] * Rw[0, 3] + R_cw[a, 1] * Rw[1, 3] + R_cw[a, 2] * Rw[2, 3] + t_cw[a]
+        for k in range(s0, s1):
+            px = p_part[k, 0]
+            py = p_part[k, 1]
+            pz = p_part[k, 2]
+            Z = Rc[2, 0] * px + Rc[2, 1] * py + Rc[2, 2] * pz + tc[2]
+            if Z <= 1e-3:
+                resid[k] = np.nan
+                continue
+            iz = 1.0 / Z
+            X = Rc[0, 0] * px + Rc[0, 1] * py + Rc[0, 2] * pz + tc[0]
+            Y = Rc[1, 0] * px + Rc[1, 1] * py + Rc[1, 2] * pz + tc[1]
+            u = fx * X * iz + cx
+            v = fy * Y * iz + cy
+            if not (u >= 0.0 and u < umax and v >= 0.0 and v < vmax):
+                resid[k] = np.nan
+                continue
+            u0 = int(u)
+            v0 = int(v)
+            a_ = u - u0
+            b_ = v - v0
+            w00 = (1.0 - a_) * (1.0 - b_)
+            w01 = a_ * (1.0 - b_)
+            w10 = (1.0 - a_) * b_
+            w11 = a_ * b_
+            D = (w00 * stack[v0, u0, 0] + w01 * stack[v0, u0 + 1, 0]
+                 + w10 * stack[v0 + 1, u0, 0] + w11 * stack[v0 + 1, u0 + 1, 0])
+            r = D - ref[k]
+            resid[k] = r
+            n_valid += 1
+            ssr += r * r
+            if r < -inside_cut:
+                continue
+            ar = abs(r)
+            om = 1.0 if ar <= c else c / ar
+            wssr += om * r * r
+            wsum += om
+            if not do_matrix:
+                continue
+            gx = (w00 * stack[v0, u0, 1] + w01 * stack[v0, u0 + 1, 1]
+                  + w10 * stack[v0 + 1, u0, 1] + w11 * stack[v0 + 1, u0 + 1, 1])
+            gy = (w00 * stack[v0, u0, 2] + w01 * stack[v0, u0 + 1, 2]
+                  + w10 * stack[v0 + 1, u0, 2] + w11 * stack[v0 + 1, u0 + 1, 2])
+            ecx = gx * fx * iz
+            ecy = gy * fy * iz
+            ecz = -(gx * (u - cx) + gy * (v - cy)) * iz
+            e0 = R_cw[0, 0] * ecx + R_cw[1, 0] * ecy + R_cw[2, 0] * ecz
+            e1 = R_cw[0, 1] * ecx + R_cw[1, 1] * ecy + R_cw[2, 1] * ecz
+            e2 = R_cw[0, 2] * ecx + R_cw[1, 2] * ecy + R_cw[2, 2] * ecz
+            dx = Rw[0, 0] * px + Rw[0, 1] * py + Rw[0, 2] * pz
+            dy = Rw[1, 0] * px + Rw[1, 1] * py + Rw[1, 2] * pz
+            dz = Rw[2, 0] * px + Rw[2, 1] * py + Rw[2, 2] * pz
+            w6[0] = e0
+            w6[1] = e1
+            w6[2] = e2
+            w6[3] = dy * e2 - dz * e1
+            w6[4] = dz * e0 - dx * e2
+            w6[5] = dx * e1 - dy * e0
+            for a in range(6):
+                oa = om * w6[a]
+                vec[j, a] -= oa * r
+                for b in range(a, 6):
+                    M[j, a, b] += oa * w6[b]
+    stats[0] += part_start[P] - part_start[0]
+    stats[1] += n_valid
+    stats[2] += ssr
+    stats[3] += wssr
+    stats[4] += wsum
+
+
+def accumulate_outline(ne: eq.NormalEquations, pts: eq.PointSet, T_world_part: np.ndarray, T_cam_world: np.ndarray,
+                       K: np.ndarray, stack: np.ndarray, huber_c: float, inside_cut: float, resid: np.ndarray,
+                       do_matrix: bool = True) -> None:
+    """Add one view's outline rows (see :func:`_outline_acc_kernel`) to ``ne``; ``stack`` = (D, Dx, Dy)."""
+    if pts.n == 0:
+        return
+    _outline_acc_kernel(pts.p_part, pts.ref, pts.part_start, np.ascontiguousarray(T_world_part),
+                        np.ascontiguousarray(T_cam_world[:3, :3]), np.ascontiguousarray(T_cam_world[:3, 3]),
+                        float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), stack, float(huber_c),
+                        float(inside_cut), bool(do_matrix), ne.M, ne.v, ne.stats, resid)
 
 
 # ---------------------------------------------------------------------------
@@ -886,12 +1006,12 @@ class Anchors:
             if pts.n == 0:
                 continue
             pts.ref[:] = -OUTLINE_INSET_PX / 2**lev   # level pixels
-            eq.accumulate(ns, pts, T, self.T_cam_world[vi], self.level_K[vi][lev], stacks[vi].stacks[lev],
-                          eq.ROBUST_HUBER, SIL_HUBER_PX, self._buf(("s", vi), pts.n), do_matrix)
+            accumulate_outline(ns, pts, T, self.T_cam_world[vi], self.level_K[vi][lev], stacks[vi].stacks[lev],
+                               SIL_HUBER_PX, SIL_INSIDE_CUT_PX, self._buf(("s", vi), pts.n), do_matrix)
             cov = self.cov_pts[vi][lev]
             if cov is not None:
                 accumulate_coverage(ns, cov, T, self.T_cam_world[vi], self.level_K[vi][lev], SIL_HUBER_PX,
-                                    COVERAGE_WEIGHT, do_matrix)
+                                    COVERAGE_WEIGHT, do_matrix, COVERAGE_CUT_PX)
         n = int(ns.stats[eq.STAT_VALID])
         self.last["silhouette"] = TermStats(n, ns.rms)
         if not do_matrix or n == 0:

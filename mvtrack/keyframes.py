@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 
 import numpy as np
 
@@ -37,6 +38,8 @@ from .resume import as_written
 
 log = logging.getLogger(__name__)
 
+#: Frames of written state the policy looks back on (its whole state; see KeyFrames).
+RECENT = 64
 #: Re-fit when the mean IoU falls this far below the median of the recent trusted frames ...
 IOU_DROP = 0.03
 #: ... or the worst view's IoU this far below its recent median ...
@@ -77,9 +80,13 @@ REFIT_BACKOFF = 15
 class KeyFrames:
     """The key-frame policy of one tracker (see the module docstring).
 
+    Its state is a function of what the output holds (:mod:`mvtrack.resume`): the status,
+    flags and ``terms`` (``iou``, ``iou_min``, ``refit``) of the last :data:`RECENT` frames
+    as written, so a resumed run continues exactly as an uninterrupted one (:meth:`restore`).
+
     Args:
         tracker: the :class:`~mvtrack.tracker.Tracker` (its anchors provide the masks).
-        fps: frame rate (for the jump check of a re-fit).
+        fps: frame rate.
         refit: re-fit degraded frames.
     """
 
@@ -89,14 +96,61 @@ class KeyFrames:
         self.refit = bool(refit)
         if not isinstance(tracker.renderer, CachedRenderer):
             tracker.renderer = CachedRenderer(tracker.renderer)
-        self.history: list[float] = []
-        self.history_min: list[float] = []
-        self.since_refit = REFIT_MIN_GAP
-        self.fails = 0
-        self.since_fail = 0
-        self.since_register = 0
+        self.records: deque = deque(maxlen=RECENT)   # (status, flags, terms) as written
         self.refits = 0
         self.seconds = 0.0
+
+    def restore(self, records) -> None:
+        """Continue from the (status, flags, terms) of the frames an interrupted run wrote."""
+        self.records.clear()
+        for st, fl, terms in list(records)[-RECENT:]:
+            self.records.append((st, frozenset(fl), dict(terms)))
+
+    # ---- state, from the records ------------------------------------------------------
+    def _ok_values(self, key: str) -> list:
+        vals = [t.get(key) for st, fl, t in self.records if st == "ok" and "silhouette_degraded" not in fl]
+        return [v for v in vals if isinstance(v, (int, float))][-IOU_HISTORY:]
+
+    @property
+    def reference(self) -> float:
+        h = self._ok_values("iou")
+        return float(np.median(h)) if len(h) >= 5 else IOU_DEFAULT
+
+    @property
+    def reference_min(self) -> float:
+        h = self._ok_values("iou_min")
+        return float(np.median(h)) if len(h) >= 5 else IOU_DEFAULT
+
+    def _since(self, pred) -> int:
+        """Frames since the last record satisfying ``pred`` (a large number if none)."""
+        for k, rec in enumerate(reversed(self.records)):
+            if pred(rec):
+                return k
+        return RECENT + 1
+
+    @property
+    def since_refit(self) -> int:
+        return self._since(lambda r: "refit" in r[2]) + 1
+
+    def fails(self, lost: bool) -> int:
+        """Re-fit attempts in a row (the most recent ones, of frames that were lost, or ok) that made
+        no progress."""
+        n = 0
+        for st, fl, t in reversed(self.records):
+            out = t.get("refit")
+            if out is None or ("refit_failed" in fl) != lost:
+                continue
+            if out != "failed":
+                break
+            n += 1
+        return n
+
+    def since_fail(self, lost: bool) -> int:
+        return self._since(lambda r: r[2].get("refit") == "failed" and ("refit_failed" in r[1]) == lost) + 1
+
+    @property
+    def since_register(self) -> int:
+        return self._since(lambda r: "template_refresh" in r[2] or "refit" in r[1]) + 1
 
     # ---- measurements --------------------------------------------------------------
     def _next_render_pose(self, pose: Pose) -> np.ndarray:
@@ -116,21 +170,13 @@ class KeyFrames:
             out[vi] = np.count_nonzero(a & m) / union if union else 1.0
         return out
 
-    @property
-    def reference(self) -> float:
-        return float(np.median(self.history)) if len(self.history) >= 5 else IOU_DEFAULT
-
-    @property
-    def reference_min(self) -> float:
-        return float(np.median(self.history_min)) if len(self.history_min) >= 5 else IOU_DEFAULT
-
     # ---- the check ------------------------------------------------------------------
     def check(self, frame: int, pose_ref: Pose, pose: Pose, res, lost: bool):
         """After the solve of ``frame``: measure, maybe re-fit, maybe schedule a template refresh.
 
         Returns:
             (pose, res) -- possibly the re-fitted pose, ``res`` with status, flags and
-            ``res.terms["iou"]`` updated.
+            ``res.terms`` (``iou``, ``iou_min``, ``refit``) updated.
         """
         from .tracker import STATUS_LOST, STATUS_OK
 
@@ -140,62 +186,71 @@ class KeyFrames:
             return pose, res
         masks = [d.mask for d in data]
         iou = self.ious(pose, masks)
-        mean = float(np.nanmean(iou)) if np.isfinite(iou).any() else float("nan")
-        worst = float(np.nanmin(iou)) if np.isfinite(iou).any() else float("nan")
+        mean = _r4(np.nanmean(iou)) if np.isfinite(iou).any() else float("nan")
+        worst = _r4(np.nanmin(iou)) if np.isfinite(iou).any() else float("nan")
         ref = self.reference
         flags = set(res.flags)
         degraded = not (mean >= IOU_FLOOR) or mean < ref - IOU_DROP or worst < self.reference_min - IOU_VIEW_DROP
         not_ok = res.status != STATUS_OK or lost
-        self.since_fail += 1
-        self.since_refit += 1
         due = REFIT_EVERY > 0 and self.since_refit >= REFIT_EVERY
         spaced = not_ok or self.since_refit >= REFIT_MIN_GAP   # ok frames: not every frame
+        outcome = None
+        accept = max(IOU_ACCEPT_FLOOR, ref - IOU_ACCEPT_DROP)
+        if self.refit and not_ok and mean >= accept:
+            # the silhouettes confirm the pose as it is: the loss ends here
+            res.status = STATUS_OK
+            flags.add("recovered")
+            flags -= {"residual_high"}
+            not_ok = False
+            anchors.request_templates()
         if self.refit and (degraded or not_ok or due) and spaced and \
-                (self.fails < REFIT_MAX_FAILS or self.since_fail >= REFIT_BACKOFF):
+                (self.fails(not_ok) < REFIT_MAX_FAILS or self.since_fail(not_ok) >= REFIT_BACKOFF):
             t0 = time.perf_counter()
-            self.since_refit = 0
-            new_pose, iou2 = self._refit(pose, masks, strong=not_ok)
-            mean2 = float(np.nanmean(iou2)) if np.isfinite(iou2).any() else float("nan")
+            new_pose, iou2 = self._refit(pose, masks, strong=not_ok, search=not_ok and self.fails(True) >= 1)
+            mean2 = _r4(np.nanmean(iou2)) if np.isfinite(iou2).any() else float("nan")
             self.seconds += time.perf_counter() - t0
             res.timings["refit"] = 1e3 * (time.perf_counter() - t0)
             # a re-fit corrects the estimate: its change is bounded in position only (silhouettes do
             # not see a limb's twist, which the fit sets towards its rest angle)
             jump = float(np.linalg.norm(new_pose.t_root - pose.t_root)) > REFIT_MAX_SHIFT
-            good = mean2 >= max(IOU_ACCEPT_FLOOR, ref - IOU_ACCEPT_DROP) and not jump
+            good = mean2 >= accept and not jump
             # a better fit is kept even when it does not recover the frame: the next re-fit starts closer
-            if good or (not jump and mean2 > mean + IOU_GAIN):
+            better = not jump and mean2 > mean + IOU_GAIN
+            if good or better:
                 pose, iou, mean = new_pose, iou2, mean2
-                worst = float(np.nanmin(iou)) if np.isfinite(iou).any() else float("nan")
+                worst = _r4(np.nanmin(iou)) if np.isfinite(iou).any() else float("nan")
                 flags.add("refit")
                 self.refits += 1
-            if good:
+            outcome = "accepted" if good else ("improved" if better else "failed")
+            if good or (not_ok and mean >= accept):   # re-fitted, or confirmed as it is, by the silhouettes
+                if not_ok:
+                    flags.add("recovered")
                 res.status = STATUS_OK
-                self.fails = 0
                 flags -= {"residual_high"}
                 anchors.request_templates()
-            else:
-                if "refit" not in flags:   # no progress at all: back off
-                    self.fails += 1
-                    self.since_fail = 0
-                if not_ok:
-                    res.status = STATUS_LOST
-                    flags.add("refit_failed")
+            elif not_ok:
+                res.status = STATUS_LOST
+                flags.add("refit_failed")
         if not (mean >= IOU_FLOOR) and res.status == STATUS_OK:
             res.status = STATUS_LOST
             flags.add("silhouette_low")
-        if res.status == STATUS_OK:
-            if np.isfinite(mean) and ("refit" in flags or not degraded):
-                self.history = (self.history + [mean])[-IOU_HISTORY:]
-                self.history_min = (self.history_min + [worst])[-IOU_HISTORY:]
-            self.since_register += 1
-            if self.since_register >= TEMPLATE_REFRESH_FRAMES and mean >= ref - IOU_TRUST_DROP:
-                anchors.request_templates()
-                self.since_register = 0
+        res.terms["iou"] = mean if np.isfinite(mean) else None
+        res.terms["iou_min"] = worst if np.isfinite(worst) else None
+        if outcome is not None:
+            res.terms["refit"] = outcome
+        if res.status == STATUS_OK and self.since_register >= TEMPLATE_REFRESH_FRAMES \
+                and mean >= ref - IOU_TRUST_DROP and anchors.template_on:
+            anchors.request_templates()
+            res.terms["template_refresh"] = True
+        if degraded and "refit" not in flags:
+            flags.add("silhouette_degraded")   # (it does not lower the reference it is compared with)
         res.flags = sorted(flags)
-        res.terms["iou"] = round(mean, 4) if np.isfinite(mean) else None
+        # the status as the loop writes it (after a loss, ok without a re-fit is still lost)
+        written = STATUS_LOST if (lost and res.status == STATUS_OK and "recovered" not in flags) else res.status
+        self.records.append((written, frozenset(flags), dict(res.terms)))
         return pose, res
 
-    def _refit(self, pose: Pose, masks, strong: bool = False):
+    def _refit(self, pose: Pose, masks, strong: bool = False, search: bool = False):
         from .errors import TrackingError
         from .fitinit import FitOptions, fit_pose
 
@@ -208,9 +263,17 @@ class KeyFrames:
             if strong:  # a lost frame: from a quarter of the resolution up, more steps
                 opts = FitOptions.refine(levels=(2, 1, 0), schedule=(("all",),) * 3,
                                          iterations={"all": RECOVER_ITERATIONS})
+            if search:  # ... and after a failed one, fit-init's random search over each limb's joints
+                opts = opts.replace(schedule=(("all",), ("search", "all"), ("all",)),
+                                    iterations={"all": RECOVER_ITERATIONS, "search": 1})
             fit = fit_pose([tr.cameras[vi] for vi in use], tr.body, [masks[vi] for vi in use], pose, opts)
         except TrackingError as exc:
             log.debug("re-fit failed: %s", exc)
             return pose, np.full(len(masks), np.nan)
         new_pose = Pose(np.array(fit.pose.R_local), np.array(fit.pose.t_root))
         return new_pose, self.ious(new_pose, masks)
+
+
+def _r4(x) -> float:
+    """Rounded as the pose line writes it (the state is what the output holds)."""
+    return round(float(x), 4)

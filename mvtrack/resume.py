@@ -48,6 +48,8 @@ log = logging.getLogger(__name__)
 
 #: Decimals of the transforms in a pose file (``PoseFrame.to_json``).
 FILE_DECIMALS = 10
+#: Frames whose status, flags and terms are handed back (the key-frame policy looks back on 64).
+RECENT_RECORDS = 64
 #: Largest difference (m, or rotation-matrix entries) between the first line of
 #: an output being resumed and the initial pose: beyond it the output belongs to
 #: another run.
@@ -88,6 +90,8 @@ class ResumeState:
             until recovered; :func:`mvtrack.tracker.starts_loss`).
         flags: the flags of the last frame (views frozen there are stale in the next pair).
         truncated: characters of a cut-off last line that were removed.
+        recent: (status, flags, terms) of the last :data:`RECENT_RECORDS` frames, oldest first
+            (the key-frame policy's state, :class:`mvtrack.keyframes.KeyFrames`).
     """
 
     frame: int
@@ -98,6 +102,7 @@ class ResumeState:
     lost: bool
     flags: list = field(default_factory=list)
     truncated: int = 0
+    recent: list = field(default_factory=list)
 
 
 def load_state(path: str | os.PathLike, body, start: int, history_len: int | None = None,
@@ -133,6 +138,7 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
     reader = PoseReader(path, strict=True)
     last = prev = None
     history: deque = deque(maxlen=history_len)
+    recent: deque = deque(maxlen=RECENT_RECORDS)
     n = 0
     for f in reader:
         want = start + n
@@ -151,6 +157,7 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
             if not isinstance(r, (int, float)) or isinstance(r, bool):
                 raise InputError(f"{path}: line {n + 1}: cannot resume: no residual (not a track output)")
             history.append(float(r))
+        recent.append((f.status, list(f.extra.get("flags", []) or []), dict(f.extra.get("terms", {}) or {})))
         prev, last = last, f
         n += 1
     if last is None:
@@ -158,4 +165,4 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
     return ResumeState(frame=last.frame, n_written=n, T=last.T_array(body, path),
                        T_prev=None if prev is None else prev.T_array(body, path), history=list(history),
                        lost=starts_loss(last.status, last.extra.get("flags", [])),
-                       flags=list(last.extra.get("flags", [])), truncated=cut)
+                       flags=list(last.extra.get("flags", [])), truncated=cut, recent=list(recent))

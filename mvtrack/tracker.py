@@ -795,6 +795,8 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
         from .keyframes import KeyFrames
 
         tracker.keyframes = KeyFrames(tracker, fps, refit=options.refit)
+        if resume is not None:
+            tracker.keyframes.restore(resume.recent)
     summary = TrackSummary(backend=getattr(tracker.renderer, "backend", ""))
     counts: dict[str, int] = {}
     sums: dict[str, float] = {}
@@ -874,7 +876,7 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
             _flag_jump(res, pose, new_pose, fps)
             if tracker.keyframes is not None:  # silhouette check, re-fit (a recovery), template refresh
                 new_pose, res = tracker.keyframes.check(frame, pose, new_pose, res, lost)
-            if lost and res.status == STATUS_OK and "refit" not in res.flags:
+            if lost and res.status == STATUS_OK and "recovered" not in res.flags:
                 # a frame-to-frame residual cannot tell a re-acquired body from a model resting on the
                 # background: without a recovery (a key-frame re-fit), frames after a loss stay lost
                 res.status = STATUS_LOST

@@ -68,6 +68,7 @@ def test_silhouette_rows_match_finite_differences(body, rng, monkeypatch):
     bilinear interpolant (a large disc, off-centre: a smooth field over the body), accumulated
     like the tracker does (Huber off here)."""
     monkeypatch.setattr(A, "SIL_HUBER_PX", 1e6)
+    monkeypatch.setattr(A, "SIL_INSIDE_CUT_PX", 1e6)
     cam = ring_cameras(1)[0]
     cols = eq.Columns(body)
     pose = _pose(body, rng)

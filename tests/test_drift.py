@@ -76,7 +76,7 @@ def test_refit_recovers_a_lost_track(rec):
     assert all(s != "ok" for s in st_off[10:])             # lost until recovered: never, here
     back = [k for k in range(12, len(st_on)) if st_on[k] == "ok"]
     assert back and back[0] <= 15, st_on[:20]
-    assert "refit" in sink_on[back[0]].extra["flags"]
+    assert {"refit", "recovered"} <= set(sink_on[back[0]].extra["flags"])
     assert all(s == "ok" for s in st_on[back[0]:])
 
 

@@ -47,13 +47,29 @@ def _camera_subset(rig, cameras: str | None):
 @click.option("--visibility/--no-visibility", default=None,
               help="Leave out model points the model occludes at the current estimate (one region render "
                    "per frame) [default: on].")
+@click.option("--silhouette/--no-silhouette", default=None,
+              help="Silhouette term: the model's outline against each view's foreground (background "
+                   "subtraction) in every iteration's system [default: see README].")
+@click.option("--silhouette-weight", type=click.FloatRange(min=0.0, max=1e6), default=None,
+              help="Information of an outline point relative to an average flow point.")
+@click.option("--template/--no-template", default=None,
+              help="Template term: each part's appearance at the last trusted key frame [default: see README].")
+@click.option("--template-weight", type=click.FloatRange(min=0.0, max=1e6), default=None,
+              help="Weight of a template point relative to a flow point.")
+@click.option("--refit/--no-refit", default=None,
+              help="Key-frame re-fits (fit-init from the current estimate) when the silhouettes degrade "
+                   "or a frame is not ok; a successful re-fit recovers a lost track [default: see README].")
+@click.option("--background", multiple=True,
+              help="Background of the silhouettes: a clip or image(s) of the empty scene (quad: one; separate: "
+                   "one per camera; repeat the option) [default: temporal median of the video].")
 @click.option("--backend", type=click.Choice(["numba", "pyrender", "egl", "osmesa", "auto"]), default="numba",
               show_default=True, help="Renderer of the model's region and depth images.")
 @click.option("--resume", is_flag=True,
               help="Continue an interrupted run: keep the complete frames of the output (-o), append the "
                    "rest (same result as an uninterrupted run with the same options).")
 def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, frames, iterations, levels,
-              robust, predict, joint_limits, visibility, backend, resume):
+              robust, predict, joint_limits, visibility, silhouette, silhouette_weight, template, template_weight,
+              refit, background, backend, resume):
     """Track the body through the VIDEO(s) of the RIG from an initial pose.
 
     VIDEO is one quad video (layout quad) or one video per camera in rig order
@@ -92,8 +108,15 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
     init_T = init.T_array(body, reader.source)
     opts = TrackOptions(backend=backend)
     changes = {k: v for k, v in dict(iterations=iterations, levels=levels, robust=robust, predict=predict,
-                                      joint_limits=joint_limits, visibility=visibility).items() if v is not None}
+                                      joint_limits=joint_limits, visibility=visibility, silhouette=silhouette,
+                                      silhouette_weight=silhouette_weight, template=template,
+                                      template_weight=template_weight, refit=refit).items() if v is not None}
     opts = replace(opts, **changes)
+    backgrounds = None
+    if opts.silhouette or opts.refit:
+        from .fit_init import _backgrounds
+
+        backgrounds = _backgrounds(sub, paths, tuple(background))
     state = None
     if resume:
         from ..resume import load_state
@@ -127,7 +150,8 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
     with PoseWriter(output, append=state is not None) as sink:
         try:
             summary = track(sub, body, video, init_T, opts, sink, first_frame=start,
-                            progress=(lambda n: bar.update(1)) if bar is not None else None, resume=state)
+                            progress=(lambda n: bar.update(1)) if bar is not None else None, resume=state,
+                            backgrounds=backgrounds)
         finally:
             if bar is not None:
                 bar.close()
