@@ -78,6 +78,8 @@ FLOW_GATE_PX = 1
 #: the silhouette term corrects a few pixels of each level (coarse to fine), the key-frame re-fit the rest.
 SIL_INSIDE_CUT_PX = 6.0
 COVERAGE_CUT_PX = 8.0
+#: Frames sampled for a temporal-median background (:func:`backgrounds_from_video`).
+BACKGROUND_SAMPLES = 15
 #: Renders kept by :class:`CachedRenderer`.
 RENDER_CACHE = 2
 #: The outline is re-extracted from a render at the current estimate at the start of the finest
@@ -202,6 +204,8 @@ def _roi(raw: np.ndarray, options: SilhouetteOptions, margin: int):
     areas = stats[1:, cv2.CC_STAT_AREA] * 4.0
     keep = areas >= max(options.min_blob_frac * H * W, options.min_blob_rel * areas.max())
     st = stats[1:][keep]
+    if len(st) == 0:   # only blobs too small to be a person
+        return None
     x0 = 2 * int(st[:, cv2.CC_STAT_LEFT].min()) - margin
     y0 = 2 * int(st[:, cv2.CC_STAT_TOP].min()) - margin
     x1 = 2 * int((st[:, cv2.CC_STAT_LEFT] + st[:, cv2.CC_STAT_WIDTH]).max()) + margin
@@ -797,6 +801,7 @@ class Anchors:
         self.masks_on = foreground is not None and (self.sil_w > 0 or masks)
         self.renderer = renderer
         self._sil_level = None
+        self.bad_views: set = set()
         self._register = True
         self.times = {"silhouette": 0.0, "template": 0.0}
         if silhouette_weight > 0 and foreground is None:
@@ -946,7 +951,7 @@ class Anchors:
             return 0
         n = 0
         for vi, per in enumerate(pts):
-            if vi >= len(ref) or ref[vi] is None:
+            if vi >= len(ref) or ref[vi] is None or vi in self.bad_views:
                 continue
             keep = ref[vi].dilated
             H, W = keep.shape
@@ -1000,7 +1005,7 @@ class Anchors:
         ns.reset()
         stacks = self.next_frame
         for vi, per in enumerate(self.sil_pts):
-            if vi in self.skip:
+            if vi in self.skip or vi in self.bad_views:  # (a bad background: see mvtrack.keyframes)
                 continue
             pts = per[lev]
             if pts.n == 0:
@@ -1105,33 +1110,46 @@ def foreground_models(backgrounds: Sequence[Background], undistorters=None,
 def backgrounds_from_video(rig, paths, n_samples: int | None = None, max_scan: int = 300) -> list[Background]:
     """Per camera temporal-median background of frames sampled evenly across the video(s).
 
+    Each sample is read by seeking (the video is not decoded twice); a sample that cannot
+    be read (a video that ends early) is skipped. The median needs the subject to move
+    away from every pixel in most samples: for a subject that stays in one place, record
+    and give a clip of the empty scene instead.
+
     Args:
         rig: the rig (camera order of the views).
         paths: the video file(s) (a background clip or the recording itself).
-        n_samples: frames sampled (default :data:`mvtrack.silhouette.MEDIAN_SAMPLES`).
+        n_samples: frames sampled (default :data:`BACKGROUND_SAMPLES`).
         max_scan: frames read when the length is unknown.
+
+    Raises:
+        VideoError: no frame could be read.
     """
-    from .silhouette import MEDIAN_SAMPLES, background_from_frames, sample_indices
+    from .errors import VideoError
+    from .silhouette import background_from_frames, sample_indices
     from .video import open_video
 
-    k = MEDIAN_SAMPLES if n_samples is None else n_samples
+    k = BACKGROUND_SAMPLES if n_samples is None else n_samples
     src = open_video(rig, paths)
     n = src.n_frames
     frames = []
-    if n is None:
-        for i, views in enumerate(src):
-            frames.append(views)
-            if i + 1 >= max_scan:
-                break
+    if n is None or n <= 2 * k:
+        try:
+            for i, views in enumerate(src):
+                frames.append(views)
+                if i + 1 >= (max_scan if n is None else n):
+                    break
+        except VideoError:
+            pass
         src.close()
         frames = [frames[i] for i in sample_indices(len(frames), k)]
     else:
         src.close()
-        wanted = set(sample_indices(n, k))
-        with open_video(rig, paths) as src:
-            for i, views in src.frames():
-                if i in wanted:
-                    frames.append(views)
-                if i >= max(wanted):
-                    break
+        for i in sample_indices(n, k):
+            try:
+                with open_video(rig, paths, start=i, max_frames=1) as one:
+                    frames.extend(one)
+            except VideoError:
+                continue
+    if not frames:
+        raise VideoError(f"{paths[0]}: no frame to build the background from")
     return [background_from_frames([f[c] for f in frames]) for c in range(len(rig.cameras))]

@@ -38,6 +38,8 @@ from .resume import as_written
 
 log = logging.getLogger(__name__)
 
+#: A view whose foreground overlaps the model at the initial pose less than this has a bad background.
+BACKGROUND_MIN_IOU = 0.7
 #: Frames of written state the policy looks back on (its whole state; see KeyFrames).
 RECENT = 64
 #: Re-fit when the mean IoU falls this far below the median of the recent trusted frames ...
@@ -97,6 +99,8 @@ class KeyFrames:
         if not isinstance(tracker.renderer, CachedRenderer):
             tracker.renderer = CachedRenderer(tracker.renderer)
         self.records: deque = deque(maxlen=RECENT)   # (status, flags, terms) as written
+        #: views whose background model does not explain the first frame (None: not checked yet)
+        self.bad_views: set | None = None
         self.refits = 0
         self.seconds = 0.0
 
@@ -105,6 +109,11 @@ class KeyFrames:
         self.records.clear()
         for st, fl, terms in list(records)[-RECENT:]:
             self.records.append((st, frozenset(fl), dict(terms)))
+        tracked = [t for _, _, t in self.records if "iou" in t or "bg_bad" in t]
+        if tracked:
+            names = [c.name for c in self.tracker.cameras]
+            self.bad_views = {names.index(n) for n in tracked[-1].get("bg_bad", []) if n in names}
+            self.tracker.anchors.bad_views = set(self.bad_views)
 
     # ---- state, from the records ------------------------------------------------------
     def _ok_values(self, key: str) -> list:
@@ -152,6 +161,29 @@ class KeyFrames:
     def since_register(self) -> int:
         return self._since(lambda r: "template_refresh" in r[2] or "refit" in r[1]) + 1
 
+    def _validate(self, pose_ref: Pose) -> None:
+        """The background model must explain the first frame: a view whose foreground has an IoU
+        below :data:`BACKGROUND_MIN_IOU` with the model at the (given, trusted) initial pose has a
+        bad background (a subject that never left its place in a temporal median, a wrong clip)
+        and its silhouettes are not used."""
+        anchors = self.tracker.anchors
+        ref = anchors.ref_frame
+        renders = self.tracker.renderer.render_all(self.tracker.math.fk(pose_ref))
+        bad = set()
+        for vi, ((labels, _), d) in enumerate(zip(renders, ref or [])):
+            a = labels > 0
+            union = np.count_nonzero(a | d.mask)
+            if union == 0 or np.count_nonzero(a & d.mask) / union < BACKGROUND_MIN_IOU:
+                bad.add(vi)
+        if ref is None:
+            bad = set(range(len(renders)))
+        if bad:
+            names = [self.tracker.cameras[vi].name for vi in sorted(bad)]
+            log.warning("track: the background does not explain the first frame in %s: no silhouettes there "
+                        "(give a clip of the empty scene with --background)", ", ".join(names))
+        self.bad_views = bad
+        anchors.bad_views = set(bad)
+
     # ---- measurements --------------------------------------------------------------
     def _next_render_pose(self, pose: Pose) -> np.ndarray:
         """The T the next frame renders at: the pose as written, as the loop continues from it."""
@@ -184,7 +216,14 @@ class KeyFrames:
         data = anchors.next_frame if anchors is not None else None
         if data is None:
             return pose, res
-        masks = [d.mask for d in data]
+        if self.bad_views is None:
+            self._validate(pose_ref)
+        names = [c.name for c in self.tracker.cameras]
+        if self.bad_views:
+            res.terms["bg_bad"] = sorted(names[vi] for vi in self.bad_views)
+        if len(self.bad_views) == len(data):
+            return pose, res
+        masks = [None if vi in self.bad_views else d.mask for vi, d in enumerate(data)]
         iou = self.ious(pose, masks)
         mean = _r4(np.nanmean(iou)) if np.isfinite(iou).any() else float("nan")
         worst = _r4(np.nanmin(iou)) if np.isfinite(iou).any() else float("nan")

@@ -155,7 +155,7 @@ class TrackOptions:
     silhouette_weight: float = 1.0
     template: bool = False
     template_weight: float = 0.5
-    refit: bool = False
+    refit: bool = True
 
     def __post_init__(self):
         if self.iterations < 1:

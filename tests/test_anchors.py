@@ -204,6 +204,10 @@ def test_fast_foreground_equals_the_silhouette_module(rng):
     np.testing.assert_array_equal(A.clean_roi(raw)[0], clean_mask(raw))
     m0, box = A.clean_roi(np.zeros_like(raw))
     assert box is None and not m0.any()
+    specks = np.zeros_like(raw)
+    specks[10:12, 10:12] = 1                              # only blobs too small to keep
+    m1, box = A.clean_roi(specks)
+    assert box is None and not m1.any() and not clean_mask(specks).any()
 
 
 def test_distance_field_pyramid(rng):

@@ -114,9 +114,15 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
     opts = replace(opts, **changes)
     backgrounds = None
     if opts.silhouette or opts.refit:
-        from .fit_init import _backgrounds
+        if background:
+            from .fit_init import _backgrounds
 
-        backgrounds = _backgrounds(sub, paths, tuple(background))
+            backgrounds = _backgrounds(sub, paths, tuple(background))
+        else:
+            from ..anchors import backgrounds_from_video
+
+            backgrounds = backgrounds_from_video(sub, paths)
+            log.info("background: temporal median of frames sampled across the video")
     state = None
     if resume:
         from ..resume import load_state
