@@ -20,7 +20,7 @@ $MV fit-init "$O/rig.yaml" "$S/video.avi" --body configs/body_default.yaml \
 
 echo "== 3. track every frame" >&2
 $MV track "$O/rig.yaml" "$S/video.avi" --body configs/body_default.yaml \
-    --init "$O/init.jsonl" -o "$O/poses.jsonl"
+    --init "$O/init.jsonl" --background "$S/background.avi" -o "$O/poses.jsonl"
 
 echo "== 4. evaluate against the simulator's ground truth" >&2
 $MV evaluate "$O/poses.jsonl" "$S/truth.jsonl" --body configs/body_default.yaml \
