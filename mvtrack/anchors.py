@@ -947,7 +947,7 @@ class Anchors:
         wrongly placed limb where it is. ``pts``: per view, per level flow PointSets (changed in
         place). Returns the number of points gated."""
         ref = self.ref_frame
-        if not self.silhouette_on or ref is None or not FLOW_GATE:
+        if not self.masks_on or ref is None or not FLOW_GATE:
             return 0
         n = 0
         for vi, per in enumerate(pts):

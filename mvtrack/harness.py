@@ -278,6 +278,41 @@ def plot(panels: list[tuple[str, list[Run]]], path: str, title: str = "") -> Non
     os.replace(tmp, path)
 
 
+PLOT_TITLE = "mvtrack: mean joint error per frame (simulated recordings, against their truth)"
+
+
+def _save_curves(panels, path: str) -> None:
+    data = {}
+    for p, (label, runs) in enumerate(panels):
+        data[f"p{p}_label"] = np.array(label)
+        for r, run_ in enumerate(runs):
+            key = f"p{p}_r{r}"
+            data[key + "_name"] = np.array(run_.name)
+            data[key + "_frames"] = run_.frames
+            data[key + "_mean"] = run_.joint_mean_mm
+            data[key + "_max"] = run_.joint_max_mm
+            data[key + "_status"] = np.array(run_.status)
+            data[key + "_fps"] = np.array(run_.fps)
+    np.savez_compressed(path, **data)
+
+
+def _load_curves(path: str):
+    z = np.load(path)
+    panels = []
+    p = 0
+    while f"p{p}_label" in z:
+        runs = []
+        r = 0
+        while f"p{p}_r{r}_name" in z:
+            k = f"p{p}_r{r}"
+            runs.append(Run(str(z[k + "_name"]), z[k + "_frames"], z[k + "_mean"], z[k + "_max"],
+                            list(z[k + "_status"]), 0.0, float(z[k + "_fps"]), {}))
+            r += 1
+        panels.append((str(z[f"p{p}_label"]), runs))
+        p += 1
+    return panels
+
+
 def format_table(rows: list[tuple[str, str, dict]]) -> str:
     keys = ["frames", "mean_mm", "worst_frame_mm", "max_joint_mm", "frames_to_loss", "frames_over_100mm",
             "not_ok", "fps"]
@@ -303,8 +338,14 @@ def main(argv=None) -> int:
     ap.add_argument("--long-frames", type=int, default=LONG.frames, help="frames of the long sequence")
     ap.add_argument("--frames", type=int, default=None, help="track at most this many frames of each")
     ap.add_argument("--json", default=None, help="also write the summaries as JSON here")
+    ap.add_argument("--curves", default=None, help="also write the per-frame errors (.npz) here")
+    ap.add_argument("--replot", default=None, help="only re-plot the curves of an earlier --curves file")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    if args.replot:
+        panels = _load_curves(args.replot)
+        plot(panels, args.out, PLOT_TITLE)
+        return 0
     chosen = []
     for tok in args.scenarios.split(","):
         if tok == "fast":
@@ -329,7 +370,9 @@ def main(argv=None) -> int:
             runs.append(r)
             rows.append((sc.name, name, s))
         panels.append((f"{sc.name}: {sc.motion} at {sc.fps:g} frames/s, 4 views 320x240", runs))
-    plot(panels, args.out, "mvtrack: mean joint error per frame (simulated, against truth)")
+    plot(panels, args.out, PLOT_TITLE)
+    if args.curves:
+        _save_curves(panels, args.curves)
     table = format_table(rows)
     print(table)
     if args.json:

@@ -58,17 +58,32 @@ IOU_ACCEPT_DROP = 0.06
 IOU_ACCEPT_FLOOR = 0.55
 #: A frame is trusted for a template refresh when its IoU is within this of the recent median.
 IOU_TRUST_DROP = 0.03
-#: Frames whose IoUs form the recent median.
-IOU_HISTORY = 30
+#: Ok frames whose IoUs form the reference, and its quantile.
+IOU_HISTORY = 60
+IOU_REFERENCE_QUANTILE = 0.8
 #: Before that many trusted frames exist, the reference is this (a typical good fit).
 IOU_DEFAULT = 0.8
 #: Frames between template registrations (at least).
 TEMPLATE_REFRESH_FRAMES = 30
 #: A re-fit that moves the root farther than this (m) from the tracked estimate is not trusted.
 REFIT_MAX_SHIFT = 0.15
+#: ... of a frame that is not ok (a re-acquisition after the estimate went astray).
+REFIT_MAX_SHIFT_LOST = 0.5
+#: ... or turns a trunk part (root, parts with several children) by more than this (rad): silhouettes
+#: do not tell front from back, a turned-around trunk fits them as well.
+REFIT_MAX_TRUNK_TURN = 0.6
+#: Use fit-init's limb search after a re-fit that did not bring the overlap back.
+REFIT_SEARCH = True
+#: A re-fit of a frame that is ok moves no part origin or marker farther than this (m), plus this
+#: many metres per unit of IoU it gains (a large gain is a correction, a marginal one with a large
+#: move another solution the silhouettes allow as well).
+REFIT_MAX_MOVE = 0.08
+REFIT_MOVE_PER_IOU = 2.0
 #: LM iterations of a re-fit per level (half and full resolution; measured: 6 is as good as 12
 #: from a pose 5 cm off, in half the time).
 REFIT_ITERATIONS = 6
+#: Pyramid levels of the re-fit of a frame that is ok (fit-init's refine: half and full size).
+REFIT_LEVELS = (1, 0)
 #: ... and of a re-fit of a frame that is not ok (levels 2, 1, 0).
 RECOVER_ITERATIONS = 12
 #: Frames between two re-fits of frames that are ok (the cost is bounded; a lost frame is re-fitted
@@ -101,6 +116,7 @@ class KeyFrames:
         self.records: deque = deque(maxlen=RECENT)   # (status, flags, terms) as written
         #: views whose background model does not explain the first frame (None: not checked yet)
         self.bad_views: set | None = None
+        self.last_ok: Pose | None = None   # the last frame written ok (a recovery's second start)
         self.refits = 0
         self.seconds = 0.0
 
@@ -117,18 +133,20 @@ class KeyFrames:
 
     # ---- state, from the records ------------------------------------------------------
     def _ok_values(self, key: str) -> list:
-        vals = [t.get(key) for st, fl, t in self.records if st == "ok" and "silhouette_degraded" not in fl]
+        vals = [t.get(key) for st, fl, t in self.records if st == "ok"]
         return [v for v in vals if isinstance(v, (int, float))][-IOU_HISTORY:]
 
     @property
     def reference(self) -> float:
+        """What a good fit reaches now: a high quantile of the recent ok frames' IoUs (a slow
+        degradation does not lower it the way a median would)."""
         h = self._ok_values("iou")
-        return float(np.median(h)) if len(h) >= 5 else IOU_DEFAULT
+        return float(np.quantile(h, IOU_REFERENCE_QUANTILE)) if len(h) >= 5 else IOU_DEFAULT
 
     @property
     def reference_min(self) -> float:
         h = self._ok_values("iou_min")
-        return float(np.median(h)) if len(h) >= 5 else IOU_DEFAULT
+        return float(np.quantile(h, IOU_REFERENCE_QUANTILE)) if len(h) >= 5 else IOU_DEFAULT
 
     def _since(self, pred) -> int:
         """Frames since the last record satisfying ``pred`` (a large number if none)."""
@@ -154,12 +172,44 @@ class KeyFrames:
             n += 1
         return n
 
+    def _last_outcome(self):
+        for _, _, t in reversed(self.records):
+            if "refit" in t:
+                return t["refit"]
+        return None
+
     def since_fail(self, lost: bool) -> int:
         return self._since(lambda r: r[2].get("refit") == "failed" and ("refit_failed" in r[1]) == lost) + 1
 
     @property
     def since_register(self) -> int:
         return self._since(lambda r: "template_refresh" in r[2] or "refit" in r[1]) + 1
+
+    def _largest_move(self, a: Pose, b: Pose) -> float:
+        """Largest displacement (m) of a part origin or a body marker between two poses."""
+        from .kinematics import markers_world
+
+        Ta, Tb = self.tracker.math.fk(a), self.tracker.math.fk(b)
+        d = float(np.linalg.norm(Ta[:, :3, 3] - Tb[:, :3, 3], axis=1).max())
+        if self.tracker.body.marker_list:
+            d = max(d, float(np.linalg.norm(markers_world(self.tracker.body, Ta)[1]
+                                            - markers_world(self.tracker.body, Tb)[1], axis=1).max()))
+        return d
+
+    def _trunk_turn(self, a: Pose, b: Pose) -> float:
+        """Largest change (rad) of a trunk part's orientation in the world between two poses."""
+        if not hasattr(self, "_trunk"):
+            names = self.tracker.body.names
+            kids = np.bincount(self.tracker.body.parent_index[self.tracker.body.parent_index >= 0],
+                               minlength=len(names))
+            # the root and the parts with several children (abdomen, chest, waist on the default body)
+            self._trunk = [j for j in range(len(names)) if self.tracker.body.parent_index[j] < 0 or kids[j] > 1]
+        Ta, Tb = self.tracker.math.fk(a), self.tracker.math.fk(b)
+        out = 0.0
+        for j in self._trunk:
+            c = (np.trace(Ta[j, :3, :3].T @ Tb[j, :3, :3]) - 1.0) * 0.5
+            out = max(out, float(np.arccos(np.clip(c, -1.0, 1.0))))
+        return out
 
     def _validate(self, pose_ref: Pose) -> None:
         """The background model must explain the first frame: a view whose foreground has an IoU
@@ -245,16 +295,32 @@ class KeyFrames:
         if self.refit and (degraded or not_ok or due) and spaced and \
                 (self.fails(not_ok) < REFIT_MAX_FAILS or self.since_fail(not_ok) >= REFIT_BACKOFF):
             t0 = time.perf_counter()
-            new_pose, iou2 = self._refit(pose, masks, strong=not_ok, search=not_ok and self.fails(True) >= 1)
+            # after a re-fit that did not bring the overlap back, fit-init's limb search (a lost limb
+            # is out of reach of a local fit)
+            search = REFIT_SEARCH and self._last_outcome() in ("failed", "improved")
+            new_pose, iou2 = self._refit(pose, masks, strong=not_ok or search, search=search)
             mean2 = _r4(np.nanmean(iou2)) if np.isfinite(iou2).any() else float("nan")
+            if not_ok and not mean2 >= accept and self.last_ok is not None:
+                # a solve that went astray (garbage frames, a jump): re-fit from the last ok frame's pose
+                # too (in memory only: a run resumed during a loss starts from the written pose)
+                alt, iou3 = self._refit(self.last_ok, masks, strong=True, search=search)
+                mean3 = _r4(np.nanmean(iou3)) if np.isfinite(iou3).any() else float("nan")
+                if mean3 > mean2:
+                    new_pose, iou2, mean2 = alt, iou3, mean3
             self.seconds += time.perf_counter() - t0
             res.timings["refit"] = 1e3 * (time.perf_counter() - t0)
             # a re-fit corrects the estimate: its change is bounded in position only (silhouettes do
             # not see a limb's twist, which the fit sets towards its rest angle)
-            jump = float(np.linalg.norm(new_pose.t_root - pose.t_root)) > REFIT_MAX_SHIFT
-            good = mean2 >= accept and not jump
+            jump = float(np.linalg.norm(new_pose.t_root - pose.t_root)) > (REFIT_MAX_SHIFT_LOST if not_ok
+                                                                           else REFIT_MAX_SHIFT) \
+                or (not not_ok and self._trunk_turn(pose, new_pose) > REFIT_MAX_TRUNK_TURN)
+            # a frame that is ok is corrected locally: a re-fit that moves a joint or a hand or foot
+            # farther is another solution the silhouettes allow as well, not a correction
+            local = not_ok or self._largest_move(pose, new_pose) <= \
+                REFIT_MAX_MOVE + REFIT_MOVE_PER_IOU * max(0.0, mean2 - mean)
+            good = mean2 >= accept and not jump and local
             # a better fit is kept even when it does not recover the frame: the next re-fit starts closer
-            better = not jump and mean2 > mean + IOU_GAIN
+            better = not jump and local and mean2 > mean + IOU_GAIN
             if good or better:
                 pose, iou, mean = new_pose, iou2, mean2
                 worst = _r4(np.nanmin(iou)) if np.isfinite(iou).any() else float("nan")
@@ -286,6 +352,8 @@ class KeyFrames:
         res.flags = sorted(flags)
         # the status as the loop writes it (after a loss, ok without a re-fit is still lost)
         written = STATUS_LOST if (lost and res.status == STATUS_OK and "recovered" not in flags) else res.status
+        if written == STATUS_OK:
+            self.last_ok = pose
         self.records.append((written, frozenset(flags), dict(res.terms)))
         return pose, res
 
@@ -298,7 +366,8 @@ class KeyFrames:
         if not use:
             return pose, np.full(len(masks), np.nan)
         try:
-            opts = FitOptions.refine(iterations={"all": REFIT_ITERATIONS})
+            opts = FitOptions.refine(levels=REFIT_LEVELS, schedule=(("all",),) * len(REFIT_LEVELS),
+                                     iterations={"all": REFIT_ITERATIONS})
             if strong:  # a lost frame: from a quarter of the resolution up, more steps
                 opts = FitOptions.refine(levels=(2, 1, 0), schedule=(("all",),) * 3,
                                          iterations={"all": RECOVER_ITERATIONS})

@@ -16,7 +16,7 @@ import time
 
 from ..fileio import atomic_write_text
 
-SECTIONS = ("render", "track", "memory")
+SECTIONS = ("render", "track", "memory", "terms")
 log = logging.getLogger("mvtrack.bench")
 
 
