@@ -250,13 +250,18 @@ def test_truncated_video_leaves_a_valid_prefix(cap, tmp_path):
     cut = tmp_path / "cut video.avi"
     cut.write_bytes(data[: int(len(data) * 0.55)])
     out = tmp_path / "poses.jsonl"
-    msg = error_line(cli(*track_args(cap, out, videos=[str(cut)])), 4, "track")
+    # the key-frame re-fits' background (a temporal median of the whole video) is not causal:
+    # a cut video has another one, so the prefix is compared without them
+    causal = ["--no-refit", "--no-silhouette"]
+    msg = error_line(cli(*track_args(cap, out, videos=[str(cut)]), *causal), 4, "track")
     frames = read_poses(out, strict=True)       # complete lines only
     k = len(frames)
     assert 0 < k < N_FRAMES and [f.frame for f in frames] == list(range(k))
     assert msg == (f"{cut}: ends early at frame {k}: last readable frame {k - 1}; "
                    f"the file header says {N_FRAMES} frames")
-    good = read_poses(cap["poses"])
+    full = tmp_path / "full.jsonl"
+    assert cli(*track_args(cap, full), *causal).exit_code == 0
+    good = read_poses(full)
     for a, b in zip(frames, good):
         assert all(np.array_equal(a.parts[n], b.parts[n]) for n in a.parts)
 
