@@ -45,5 +45,7 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m mvtrack.bench --out bench/results.md
 
+drift: $(STAMP) ; $(PY) -m mvtrack.harness --out docs/drift.png --json docs/drift.json --curves /tmp/mvtrack-drift/curves.npz
+
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache demo_out
