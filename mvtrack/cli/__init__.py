@@ -65,8 +65,9 @@ def progress_enabled() -> bool:
     return not (root and root.obj and root.obj.get("quiet"))
 
 
-def command(name: str, **kw):
-    """Register a command on :data:`main` with the standard error handling."""
+def guard(name: str):
+    """The standard error handling of a command (also for subcommands of a group):
+    MvtrackError -> one line ``mvtrack NAME: error: ...`` and its exit code."""
 
     def deco(fn):
         @functools.wraps(fn)
@@ -90,7 +91,16 @@ def command(name: str, **kw):
                     pass
                 sys.exit(0)
 
-        return main.command(name, **kw)(wrapper)
+        return wrapper
+
+    return deco
+
+
+def command(name: str, **kw):
+    """Register a command on :data:`main` with the standard error handling."""
+
+    def deco(fn):
+        return main.command(name, **kw)(guard(name)(fn))
 
     return deco
 

@@ -7,11 +7,9 @@ calibrated rigs.
 
 from __future__ import annotations
 
-import functools
 import json
 import logging
 import os
-import sys
 
 import click
 
@@ -151,23 +149,9 @@ def _write_overlays(images: dict, folder: str) -> None:
 # ---- mvtrack cameras import/export --------------------------------------------------
 def _guarded(name: str):
     """The error handling of :func:`mvtrack.cli.command` for subcommands of a group."""
-    from ..errors import MvtrackError
-    from . import _State
+    from . import guard
 
-    def deco(fn):
-        @functools.wraps(fn)
-        def wrapper(*args, **kwargs):
-            try:
-                return fn(*args, **kwargs)
-            except MvtrackError as exc:
-                if _State.debug:
-                    raise
-                click.echo(f"mvtrack {name}: error: {str(exc).replace(chr(10), ' ')}", err=True)
-                sys.exit(exc.exit_code)
-
-        return wrapper
-
-    return deco
+    return guard(name)
 
 
 @main.group("cameras")
