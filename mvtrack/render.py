@@ -244,8 +244,27 @@ def gl_context(platform: str | None = None) -> _GLContext:
         raise RenderError("no off-screen rendering backend works (" + "; ".join(errors) + ")")
 
 
+def set_viewport(ctx: _GLContext, size: tuple[int, int]) -> None:
+    """Make the next render of ``ctx`` (from :func:`gl_context`) ``size = (w, h)`` pixels.
+
+    Sets the off-screen renderer's viewport; under OSMesa also resizes its
+    buffer in place (:func:`_fit_osmesa_viewport`). Call with ``ctx.lock`` held.
+    """
+    off = ctx.offscreen
+    off.viewport_width, off.viewport_height = int(size[0]), int(size[1])
+    if ctx.platform == "osmesa":
+        _fit_osmesa_viewport(off, int(size[0]), int(size[1]))
+
+
 # ---------------------------------------------------------------------------
 # the renderer
+
+
+def resolve_backend(backend: str) -> str:
+    """The backend ``backend`` stands for: ``"numba"``, ``"pyrender"``, ``"egl"`` or
+    ``"osmesa"`` (``"auto"`` resolved through ``$MVTRACK_RENDER``); raises
+    :class:`RenderError` for an unknown name."""
+    return _resolve_backend(backend)
 
 
 def _resolve_backend(backend: str) -> str:

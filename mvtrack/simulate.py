@@ -28,7 +28,10 @@ How a view is made: the region renderer gives part labels and depth at every
 pixel of a pinhole view; each foreground pixel is back-projected with its
 depth to the camera frame, taken to the world and into its part's frame,
 where that part's solid texture and the shading are evaluated; background
-pixels see the room along their ray. A distorted camera renders a larger
+pixels see the room along their ray. ``renderer="pyrender"`` draws the same
+scene with GL instead (:mod:`mvtrack.render_color`: the solid textures baked
+into per-part texture atlases, the room as a textured box, pyrender's
+directional light for the lambert shading), numpy stays the default. A distorted camera renders a larger
 pinhole view which is then distorted with ``cv2.remap`` (each distorted pixel
 looks up its undistorted location), so the video is what a real lens gives.
 Motion blur averages sub-frame renders over the shutter time; sensor noise is
@@ -90,6 +93,8 @@ DISTORT_PAD = 2
 #: recording's first frame: its centre this far (m) from the volume centre
 #: towards cam2 (its long side across cam2's view, inside its field of view).
 FLOOR_BOARD_OFFSET = 0.5
+#: Colour renderers: the per-pixel numpy path, or pyrender (mvtrack.render_color).
+RENDERERS = ("numpy", "pyrender")
 #: Rounding of the rough guess written to guess.yaml: position (m), heading (deg).
 GUESS_STEP_M = 0.1
 GUESS_STEP_DEG = 15.0
@@ -203,12 +208,20 @@ class Scene:
         cameras: the rig's cameras (distortion honoured).
         appearance: textures, shading, background.
         rng: draws the textures and the room.
-        backend: the region renderer's backend.
+        backend: the region renderer's backend (with ``renderer="pyrender"``:
+            ``egl``/``osmesa`` pick the GL platform; labels then come from the
+            colour renderer's scene unless the backend is numba).
+        renderer: colour views from ``"numpy"`` (per pixel) or ``"pyrender"``
+            (:class:`mvtrack.render_color.ColorRenderer`); the same seed gives
+            the same textures and room either way.
     """
 
     def __init__(self, body: Body, cameras: Sequence[Camera], appearance: Appearance,
-                 rng: np.random.Generator, backend: str = "auto"):
-        from .render import Renderer
+                 rng: np.random.Generator, backend: str = "auto", renderer: str = "numpy"):
+        from .render import Renderer, resolve_backend
+
+        if renderer not in RENDERERS:
+            raise InputError(f"renderer: expected one of {', '.join(RENDERERS)}, got {renderer!r}")
 
         if appearance.shading not in tex.SHADING:
             raise InputError(f"shading: expected one of {', '.join(tex.SHADING)}, got {appearance.shading!r}")
@@ -231,6 +244,16 @@ class Scene:
             else:
                 self.pinholes.append(c)
                 self.maps.append(None)
+        self.renderer_kind = renderer
+        self.color = None
+        if renderer == "pyrender":
+            chosen = resolve_backend(backend)
+            # a second pyrender scene in this process would make the context re-upload
+            # both scenes at every switch: labels then come from the colour scene
+            self.renderer = Renderer(body, self.pinholes, backend="numba") if chosen == "numba" else None
+            self.color = self._color_renderer(chosen)
+            self.backgrounds = [np.asarray(b, np.float64) for b in self.color.backgrounds]
+            return
         self.renderer = Renderer(body, self.pinholes, backend=backend)
         if appearance.background == "plain":
             self.backgrounds = [np.broadcast_to(np.array(PLAIN_BACKGROUND), (c.height, c.width, 3)).copy()
@@ -238,8 +261,28 @@ class Scene:
         else:
             self.backgrounds = [tex.background_image(self.room, c) for c in self.pinholes]
 
-    def shade(self, i: int, T_world_part: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pinhole view ``i``: (H, W, 3) float BGR in [0, 1] and (H, W) uint8 labels."""
+    def _color_renderer(self, backend: str):
+        from . import render_color as RC
+
+        footprint = RC.nominal_footprint(self.pinholes)
+        plain = self.appearance.background == "plain"
+        quads = [] if plain else RC.room_quads(self.room, footprint * RC.ROOM_TEXELS_PER_FOOTPRINT)
+        return RC.ColorRenderer.from_body(
+            self.body, self.textures, self.pinholes, background=quads,
+            bg_color=PLAIN_BACKGROUND if plain else (0.0, 0.0, 0.0), shading=self.appearance.shading,
+            footprint=footprint, platform=backend if backend in ("egl", "osmesa") else None)
+
+    def _labels(self, i: int, T_world_part: np.ndarray) -> np.ndarray:
+        if self.renderer is not None:
+            return self.renderer.render(T_world_part, i)[0]
+        return self.color.render_labels(T_world_part, i)
+
+    def shade(self, i: int, T_world_part: np.ndarray, labels: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Pinhole view ``i``: (H, W, 3) float BGR in [0, 1] and (H, W) uint8 labels
+        (None with ``labels=False`` on the pyrender path, which renders them separately)."""
+        if self.color is not None:
+            img = self.color.render(T_world_part, i)
+            return img, (self._labels(i, T_world_part) if labels else None)
         labels, depth = self.renderer.render(T_world_part, i)
         cam = self.pinholes[i]
         img = self.backgrounds[i].copy()
@@ -278,7 +321,7 @@ class Scene:
         mid = len(T_list) // 2
         labels = None
         for k, T in enumerate(T_list):
-            img, lab = self.shade(i, T)
+            img, lab = self.shade(i, T, labels=k == mid)
             acc = img if acc is None else acc + img
             if k == mid:
                 labels = lab
@@ -397,6 +440,7 @@ class SimOptions:
     save_labels: bool = False
     background_frames: int = DEFAULT_BACKGROUND_FRAMES
     backend: str = "auto"
+    renderer: str = "numpy"           # colour views: numpy | pyrender (mvtrack.render_color)
 
 
 @dataclass
@@ -454,6 +498,8 @@ def simulate(out_dir: str | os.PathLike, opts: SimOptions,
         raise InputError(f"blur: expected at least 1 sub-frame, got {opts.blur}")
     if opts.noise < 0:
         raise InputError(f"noise: expected a non-negative standard deviation, got {opts.noise}")
+    if opts.renderer not in RENDERERS:
+        raise InputError(f"renderer: expected one of {', '.join(RENDERERS)}, got {opts.renderer!r}")
     if opts.calibration not in CALIBRATIONS:
         raise InputError(f"calibration: expected one of {', '.join(CALIBRATIONS)}, got {opts.calibration!r}")
     ss = np.random.SeedSequence(int(opts.seed))
@@ -511,7 +557,7 @@ def simulate(out_dir: str | os.PathLike, opts: SimOptions,
     write_poses(frames[:1], out("init.jsonl"))
     atomic_write_text(out("guess.yaml"), yaml.safe_dump(_guess(body, poses[0]), sort_keys=False))
 
-    scene = Scene(body, rig.cameras, opts.appearance, rng_look, backend=opts.backend)
+    scene = Scene(body, rig.cameras, opts.appearance, rng_look, backend=opts.backend, renderer=opts.renderer)
     total = n_frames + (opts.calib_frames if opts.calibration != "none" else 0)
     label_dirs = []
     if opts.save_labels:

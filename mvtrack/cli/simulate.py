@@ -97,9 +97,12 @@ def _human(n: int) -> str:
 @click.option("--save-labels", is_flag=True, help="Also write the true region images (labels/CAM/FRAME.png).")
 @click.option("--backend", default="auto", show_default=True,
               help="Region renderer backend: auto | numba | pyrender | egl | osmesa.")
+@click.option("--renderer", type=click.Choice(["numpy", "pyrender"]), default="numpy", show_default=True,
+              help="Colour views: numpy (textures evaluated per pixel) or pyrender (textured meshes and room "
+                   "through GL; --backend egl|osmesa picks its GL platform).")
 def simulate_cmd(out_dir, motion, bvh_map, n_frames, fps, speed, n_cameras, size, radius, height, fov, dist,
                  rig_path, layout, body_path, codec, seed, noise, blur, shading, background, texture_mode,
-                 texture_image, calibration, calib_frames, background_frames, save_labels, backend):
+                 texture_image, calibration, calib_frames, background_frames, save_labels, backend, renderer):
     """Write a synthetic multi-view recording of a textured subject with its ground truth.
 
     \b
@@ -122,7 +125,7 @@ def simulate_cmd(out_dir, motion, bvh_map, n_frames, fps, speed, n_cameras, size
                       dist=_dist(dist), layout=layout, codec=codec, seed=seed, noise=noise, blur=blur,
                       appearance=Appearance(shading, background, texture_mode, texture_image),
                       calibration=calibration, calib_frames=calib_frames, save_labels=save_labels,
-                      background_frames=background_frames, backend=backend)
+                      background_frames=background_frames, backend=backend, renderer=renderer)
     bar = None
     if progress_enabled():
         from tqdm import tqdm
