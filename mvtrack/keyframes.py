@@ -79,6 +79,16 @@ REFIT_SEARCH = True
 #: move another solution the silhouettes allow as well).
 REFIT_MAX_MOVE = 0.08
 REFIT_MOVE_PER_IOU = 2.0
+#: ... but any move is a correction when the re-fit brings a degraded frame's IoU back to within this of
+#: the reference, gaining at least this (measured on the simulated pitch: the tracked forearm flipped
+#: in the whip, IoU 0.91 against a reference of 0.97; the re-fit, 0.975, moved the hand 0.46 m, back
+#: to within 7 mm of the truth, and was refused by the move bound alone).
+IOU_RESTORE_DROP = 0.015
+IOU_RESTORE_GAIN = 0.03
+#: Views with silhouettes that such a correction needs (measured: with the temporal-median background
+#: of a subject throwing in place, two of four views had none, and the overrides raised the pitch's
+#: mean joint error from 21 to 58 mm).
+RESTORE_MIN_VIEWS = 3
 #: LM iterations of a re-fit per level (half and full resolution; measured: 6 is as good as 12
 #: from a pose 5 cm off, in half the time).
 REFIT_ITERATIONS = 6
@@ -92,6 +102,21 @@ REFIT_MIN_GAP = 4
 #: After this many failed re-fits in a row, re-fits are tried only every REFIT_BACKOFF frames.
 REFIT_MAX_FAILS = 3
 REFIT_BACKOFF = 15
+#: Background holes: pixels where, at the trusted initial pose, the model covers the subject but the
+#: background model says background (a temporal median of a subject that stayed in place holds the
+#: subject there). Such a pixel tells nothing: the overlaps and re-fits ignore it (the mask takes the
+#: model's own silhouette there). The hole is the region grown by this (px at a 240-row view) ...
+HOLE_GROW_PX = 3
+#: ... and kept only when it covers at least this fraction of the model's pixels in the view (below,
+#: it is camouflage or noise of a good background) ...
+HOLE_MIN_FRAC = 0.05
+#: A view whose background fails the first-frame check (:data:`BACKGROUND_MIN_IOU`) is not rescued by
+#: its hole: a median that holds the subject at the first frame's place is wrong elsewhere too (where
+#: the subject stood in most samples). Measured: rescuing such views (a subject throwing in place,
+#: holes of 76-79 % of the model in two of four views) brought the pitch from 20.6 to 10.5 mm mean
+#: joint error but lost a 20-frame zoomed capture that is perfect without them
+#: (tests/test_reliability.py::test_a_part_no_camera_sees); the holes of valid views (8 % in the
+#: third view of the pitch) alone: 20.6 -> 17.7 mm.
 
 
 class KeyFrames:
@@ -117,6 +142,8 @@ class KeyFrames:
         #: views whose background model does not explain the first frame (None: not checked yet)
         self.bad_views: set | None = None
         self.last_ok: Pose | None = None   # the last frame written ok (a recovery's second start)
+        #: per view (H, W) bool background holes, or None (see :meth:`find_holes`)
+        self.holes: list | None = None
         self.refits = 0
         self.seconds = 0.0
 
@@ -130,6 +157,7 @@ class KeyFrames:
             names = [c.name for c in self.tracker.cameras]
             self.bad_views = {names.index(n) for n in tracked[-1].get("bg_bad", []) if n in names}
             self.tracker.anchors.bad_views = set(self.bad_views)
+            self._drop_holes(self.bad_views)
 
     # ---- state, from the records ------------------------------------------------------
     def _ok_values(self, key: str) -> list:
@@ -211,6 +239,56 @@ class KeyFrames:
             out = max(out, float(np.arccos(np.clip(c, -1.0, 1.0))))
         return out
 
+    def find_holes(self, data0, T0: np.ndarray) -> None:
+        """Find the background holes (:data:`HOLE_GROW_PX`) from the first frame of the run.
+
+        Args:
+            data0: per view :class:`~mvtrack.anchors.SilhouetteFrame` of the run's first frame
+                (:meth:`Tracker.prepare_frame`); the same frame whether the run is fresh or resumed.
+            T0: (P, 4, 4) ``T_world_part`` of the initial pose given for that frame.
+        """
+        import cv2
+
+        if data0 is None:
+            return
+        renders = self.tracker.renderer.render_all(np.asarray(T0, float))
+        holes = []
+        for vi, ((labels, _), d) in enumerate(zip(renders, data0)):
+            model = labels > 0
+            n_model = np.count_nonzero(model)
+            hole = model & ~d.mask
+            if n_model == 0 or np.count_nonzero(hole) < HOLE_MIN_FRAC * n_model:
+                holes.append(None)
+                continue
+            r = max(1, int(round(HOLE_GROW_PX * labels.shape[0] / 240)))
+            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+            hole = cv2.dilate(hole.astype(np.uint8), k).astype(bool) & ~(d.mask & ~model)
+            holes.append(hole)
+            log.info("track: %s: the background model holds the subject on %.0f%% of its pixels at the "
+                     "first frame; those pixels are ignored by the silhouette checks", self.tracker.cameras[vi].name,
+                     100.0 * np.count_nonzero(model & ~d.mask) / n_model)
+        self.holes = holes if any(h is not None for h in holes) else None
+
+    def _drop_holes(self, views) -> None:
+        if self.holes is not None:
+            self.holes = [None if vi in views else h for vi, h in enumerate(self.holes)]
+            if all(h is None for h in self.holes):
+                self.holes = None
+
+    def _filled(self, masks, renders) -> list:
+        """The masks with their holes taking the model's silhouette of ``renders`` (no information there)."""
+        if self.holes is None:
+            return list(masks)
+        out = []
+        for m, h, (labels, _) in zip(masks, self.holes, renders):
+            if m is None or h is None:
+                out.append(m)
+                continue
+            m = m.copy()
+            m[h] = labels[h] > 0
+            out.append(m)
+        return out
+
     def _validate(self, pose_ref: Pose) -> None:
         """The background model must explain the first frame: a view whose foreground has an IoU
         below :data:`BACKGROUND_MIN_IOU` with the model at the (given, trusted) initial pose has a
@@ -233,6 +311,7 @@ class KeyFrames:
                         "(give a clip of the empty scene with --background)", ", ".join(names))
         self.bad_views = bad
         anchors.bad_views = set(bad)
+        self._drop_holes(bad)
 
     # ---- measurements --------------------------------------------------------------
     def _next_render_pose(self, pose: Pose) -> np.ndarray:
@@ -244,7 +323,7 @@ class KeyFrames:
         """(C,) IoU of the model at ``pose`` with the masks (NaN for a skipped view)."""
         renders = self.tracker.renderer.render_all(self._next_render_pose(pose))
         out = np.full(len(renders), np.nan)
-        for vi, ((labels, _), m) in enumerate(zip(renders, masks)):
+        for vi, ((labels, _), m) in enumerate(zip(renders, self._filled(masks, renders))):
             if vi in self.tracker.skip or m is None:
                 continue
             a = labels > 0
@@ -316,7 +395,12 @@ class KeyFrames:
                 or (not not_ok and self._trunk_turn(pose, new_pose) > REFIT_MAX_TRUNK_TURN)
             # a frame that is ok is corrected locally: a re-fit that moves a joint or a hand or foot
             # farther is another solution the silhouettes allow as well, not a correction
-            local = not_ok or self._largest_move(pose, new_pose) <= \
+            # -- unless it restores a degraded frame's overlap to what good fits reach now: then the
+            # tracked pose was the wrong solution (a limb the flow carried astray), not the re-fit
+            # (from silhouettes in at least RESTORE_MIN_VIEWS views: two do not pin a limb in depth)
+            restores = degraded and mean2 >= ref - IOU_RESTORE_DROP and mean2 - mean >= IOU_RESTORE_GAIN \
+                and np.count_nonzero(np.isfinite(iou2)) >= RESTORE_MIN_VIEWS
+            local = not_ok or restores or self._largest_move(pose, new_pose) <= \
                 REFIT_MAX_MOVE + REFIT_MOVE_PER_IOU * max(0.0, mean2 - mean)
             good = mean2 >= accept and not jump and local
             # a better fit is kept even when it does not recover the frame: the next re-fit starts closer
@@ -374,6 +458,7 @@ class KeyFrames:
             if search:  # ... and after a failed one, fit-init's random search over each limb's joints
                 opts = opts.replace(schedule=(("all",), ("search", "all"), ("all",)),
                                     iterations={"all": RECOVER_ITERATIONS, "search": 1})
+            masks = self._filled(masks, tr.renderer.render_all(self._next_render_pose(pose)))
             fit = fit_pose([tr.cameras[vi] for vi in use], tr.body, [masks[vi] for vi in use], pose, opts)
         except TrackingError as exc:
             log.debug("re-fit failed: %s", exc)

@@ -762,7 +762,8 @@ class TrackSummary:
 
 
 def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = TrackOptions(), sink=None,
-          first_frame: int = 0, renderer=None, progress=None, resume=None, backgrounds=None) -> TrackSummary:
+          first_frame: int = 0, renderer=None, progress=None, resume=None, backgrounds=None,
+          hole_reference=None) -> TrackSummary:
     """Track ``body`` through ``video`` from the initial pose ``init_T``.
 
     Args:
@@ -782,6 +783,9 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
             is that frame's image and is not written again (see :mod:`mvtrack.resume`).
         backgrounds: per camera :class:`~mvtrack.silhouette.Background` (as recorded) for the
             silhouette term and the key frames (:mod:`mvtrack.anchors`); None: those are off.
+        hole_reference: ``(views, T_world_part)`` of the run's first frame and its given pose (the
+            same for a fresh and a resumed run): where the background model holds the subject
+            there, the silhouette checks ignore it (:meth:`mvtrack.keyframes.KeyFrames.find_holes`).
 
     Returns:
         :class:`TrackSummary` (``frames``: frames written).
@@ -795,6 +799,9 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
         from .keyframes import KeyFrames
 
         tracker.keyframes = KeyFrames(tracker, fps, refit=options.refit)
+        if hole_reference is not None:
+            views0, T0 = hole_reference
+            tracker.keyframes.find_holes(tracker.prepare_frame(views0)[1], T0)
         if resume is not None:
             tracker.keyframes.restore(resume.recent)
     summary = TrackSummary(backend=getattr(tracker.renderer, "backend", ""))
@@ -875,7 +882,9 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
             # flagged only: retrying a jumping solve without the prediction measured worse (pitch)
             _flag_jump(res, pose, new_pose, fps)
             if tracker.keyframes is not None:  # silhouette check, re-fit (a recovery), template refresh
+                tk = time.perf_counter()
                 new_pose, res = tracker.keyframes.check(frame, pose, new_pose, res, lost)
+                res.timings["keyframes"] = 1e3 * (time.perf_counter() - tk)   # re-fits included
             if lost and res.status == STATUS_OK and "recovered" not in res.flags:
                 # a frame-to-frame residual cannot tell a re-acquired body from a model resting on the
                 # background: without a recovery (a key-frame re-fit), frames after a loss stay lost

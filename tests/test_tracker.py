@@ -305,7 +305,16 @@ def test_simulated_pitch_four_views_no_lost_frame(simulated):
     folder = simulated("pitch")
     s = _cli_track_eval(folder, "poses.jsonl")
     assert s["frames"] == 91 and s["lost_frames"] == 0, s
-    assert s["joint_mean_mm"] < 45, s
-    if s["joint_mean_mm"] >= 20:
-        pytest.xfail(f"mean joint error {s['joint_mean_mm']:.1f} mm >= 20 mm on the simulated pitch: "
-                     "frame-to-frame flow loses the throwing forearm in the whip (issue 10's anchoring)")
+    # without a clip of the empty scene: the temporal-median background holds the subject throwing
+    # in place in two of the four views, which lose their silhouettes (measured 17.7 mm)
+    assert s["joint_mean_mm"] < 20, s
+
+
+@pytest.mark.slow
+def test_simulated_pitch_with_a_background_clip(simulated):
+    """The same pitch with the simulator's clip of the empty scene: every view's silhouette checks the
+    whip, whose flipped forearm a key-frame re-fit puts back (measured 5.8 mm, distal markers 8.5 mm)."""
+    folder = simulated("pitch")
+    s = _cli_track_eval(folder, "poses_bg.jsonl", "--background", str(folder / "background.avi"))
+    assert s["frames"] == 91 and s["lost_frames"] == 0, s
+    assert s["joint_mean_mm"] < 10 and s["marker_mean_mm"] < 15, s

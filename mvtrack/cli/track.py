@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+import threading
+import time
 
 import click
 
@@ -22,6 +24,57 @@ def _camera_subset(rig, cameras: str | None):
     if len(set(names)) != len(names):
         raise click.BadParameter("a camera is listed twice", param_hint="--cameras")
     return rig.subset(names), [rig.names.index(n) for n in names]
+
+
+class _Job:
+    """``fn(*args)`` in a thread; :meth:`result` waits and returns it (or raises its error).
+
+    The start-up overlaps the background model's video decoding (OpenCV releases the GIL)
+    with loading the body and the first loads of the numba caches: measured on the bench
+    walk (FFV1), start-up 4.7 -> 3.4 s.
+    """
+
+    def __init__(self, fn, *args):
+        self._out = None
+        self._exc: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, args=(fn, args), name="mvtrack-background",
+                                        daemon=True)
+        self._thread.start()
+
+    def _run(self, fn, args) -> None:
+        try:
+            self._out = fn(*args)
+        except BaseException as exc:  # handed to the caller
+            self._exc = exc
+
+    def result(self):
+        self._thread.join()
+        if self._exc is not None:
+            raise self._exc
+        return self._out
+
+
+def _load_backgrounds(sub, paths, background: tuple):
+    """Per camera backgrounds: the given clip or images, else the temporal median of the video."""
+    if background:
+        from .fit_init import _backgrounds
+
+        return _backgrounds(sub, paths, background)
+    from ..anchors import backgrounds_from_video
+
+    out = backgrounds_from_video(sub, paths)
+    log.info("background: temporal median of frames sampled across the video")
+    return out
+
+
+def _warm_up(body, cameras, T, backend: str) -> None:
+    """Load the renderer's compiled kernels from numba's cache (and start LLVM) now, while the
+    background decodes: one render of one view, thrown away (results do not depend on it)."""
+    if backend != "numba":
+        return
+    from ..fitinit import _make_renderer
+
+    _make_renderer(body, cameras[:1]).render(T, 0)
 
 
 @command("track")
@@ -77,6 +130,9 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
     solved, with its status (ok, lost, diverged), residual, number of
     equations, iterations and timings.
     """
+    from ._startup import T0
+
+    marks = [("command line", time.perf_counter())]   # the start-up split, logged at the end
     from dataclasses import replace
 
     from ..body import load_body
@@ -88,12 +144,22 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
 
     if resume and output == "-":
         raise click.UsageError("--resume continues an output file; it cannot be used with -o -")
+    marks.append(("imports", time.perf_counter()))
     rig = load_rig(rig_path)
-    body = load_body(body_path)
     sub, idx = _camera_subset(rig, cameras)
     paths = list(videos)
     if rig.layout.kind == "separate" and cameras and len(paths) == len(rig.cameras):
         paths = [paths[i] for i in idx]
+    opts = TrackOptions(backend=backend)
+    changes = {k: v for k, v in dict(iterations=iterations, levels=levels, robust=robust, predict=predict,
+                                      joint_limits=joint_limits, visibility=visibility, silhouette=silhouette,
+                                      silhouette_weight=silhouette_weight, template=template,
+                                      template_weight=template_weight, refit=refit).items() if v is not None}
+    opts = replace(opts, **changes)
+    # the background model decodes in a thread while the body, the initial pose and the caches load
+    bg_job = _Job(_load_backgrounds, sub, paths, tuple(background)) if opts.silhouette or opts.refit else None
+    body = load_body(body_path)
+    marks.append(("body", time.perf_counter()))
     init = None
     reader = PoseReader(init_path)
     for f in reader:
@@ -106,23 +172,15 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
     if init.frame != start:
         log.warning("%s: no pose for frame %d; using the pose of frame %d", reader.source, start, init.frame)
     init_T = init.T_array(body, reader.source)
-    opts = TrackOptions(backend=backend)
-    changes = {k: v for k, v in dict(iterations=iterations, levels=levels, robust=robust, predict=predict,
-                                      joint_limits=joint_limits, visibility=visibility, silhouette=silhouette,
-                                      silhouette_weight=silhouette_weight, template=template,
-                                      template_weight=template_weight, refit=refit).items() if v is not None}
-    opts = replace(opts, **changes)
-    backgrounds = None
-    if opts.silhouette or opts.refit:
-        if background:
-            from .fit_init import _backgrounds
-
-            backgrounds = _backgrounds(sub, paths, tuple(background))
-        else:
-            from ..anchors import backgrounds_from_video
-
-            backgrounds = backgrounds_from_video(sub, paths)
-            log.info("background: temporal median of frames sampled across the video")
+    if bg_job is not None:
+        _warm_up(body, sub.cameras, init_T, opts.backend)
+    marks.append(("initial pose, cache warm-up", time.perf_counter()))
+    backgrounds = bg_job.result() if bg_job is not None else None
+    marks.append(("waiting for the background", time.perf_counter()))
+    hole_reference = None
+    if backgrounds is not None:   # the run's first frame and its given pose (a resumed run too)
+        with open_video(sub, paths, start=start, max_frames=1) as first:
+            hole_reference = (next(iter(first)), init_T)
     state = None
     if resume:
         from ..resume import load_state
@@ -153,14 +211,29 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
         from tqdm import tqdm
 
         bar = tqdm(total=total, unit="frame", desc="track", leave=False, dynamic_ncols=True)
+    marks.append(("video, output", time.perf_counter()))
+    t_first: list[float] = []
+
+    def progress(n):
+        if not t_first and n >= 2:   # the first solved frame written (n = 1: the initial pose)
+            t_first.append(time.perf_counter())
+        if bar is not None:
+            bar.update(1)
     with PoseWriter(output, append=state is not None) as sink:
         try:
             summary = track(sub, body, video, init_T, opts, sink, first_frame=start,
-                            progress=(lambda n: bar.update(1)) if bar is not None else None, resume=state,
-                            backgrounds=backgrounds)
+                            progress=progress, resume=state,
+                            backgrounds=backgrounds, hole_reference=hole_reference)
         finally:
             if bar is not None:
                 bar.close()
+    if t_first:
+        marks.append(("tracker set-up, first frame", t_first[0]))
+    t_prev, parts = T0, []
+    for name, t in marks:
+        parts.append(f"{name} {t - t_prev:.2f}")
+        t_prev = t
+    log.info("start-up %.2f s: %s s (background decoded in a thread)", t_prev - T0, ", ".join(parts))
     counts = ", ".join(f"{k} {v}" for k, v in sorted(summary.status_counts.items()))
     log.info("tracked %d frames with %d cameras in %.1f s (%.1f frames/s; %s)", summary.frames,
              len(sub.cameras), summary.seconds, summary.fps, counts)
