@@ -8,9 +8,12 @@ code of their class; ``--debug`` shows the traceback instead.
 
 from __future__ import annotations
 
+from . import _startup  # noqa: F401  (first: settings that must precede numpy's import)
+
 import functools
 import importlib
 import logging
+import os
 import sys
 
 import click
@@ -62,7 +65,9 @@ def progress_enabled() -> bool:
     """Progress bars on stderr unless --quiet (or stderr is not a terminal and MVTRACK_PROGRESS=0)."""
     ctx = click.get_current_context(silent=True)
     root = ctx.find_root() if ctx else None
-    return not (root and root.obj and root.obj.get("quiet"))
+    if root and root.obj and root.obj.get("quiet"):
+        return False
+    return not (os.environ.get("MVTRACK_PROGRESS", "").strip() == "0" and not sys.stderr.isatty())
 
 
 def guard(name: str):
