@@ -1115,10 +1115,32 @@ def default_torso(body: Body) -> tuple[str, ...]:
 # the fit
 
 
+#: Bodies whose meshes were checked for closedness (id -> (body, closed)); the check (trimesh's
+#: is_volume of every part) took 16 ms of every renderer a fit made: 1 s of the bench walk's 18 re-fits.
+_CLOSED: dict[int, tuple[Body, bool]] = {}
+_CLOSED_MAX = 16
+
+
+def _meshes_closed(body: Body) -> bool:
+    """:func:`mvtrack.render._meshes_are_closed` of ``body``, computed once per body object."""
+    from .render import _meshes_are_closed
+
+    hit = _CLOSED.get(id(body))
+    if hit is not None and hit[0] is body:   # the body is held, so its id is not reused meanwhile
+        return hit[1]
+    closed = _meshes_are_closed(body)
+    if len(_CLOSED) >= _CLOSED_MAX:
+        _CLOSED.pop(next(iter(_CLOSED)))
+    _CLOSED[id(body)] = (body, closed)
+    return closed
+
+
 def _make_renderer(body: Body, cameras: Sequence[Camera], cull_back: bool | None = None):
     """The numba region renderer (the fit makes many: its info line is held back)."""
     from .render import Renderer
 
+    if cull_back is None:
+        cull_back = _meshes_closed(body)
     rlog = logging.getLogger("mvtrack.render")
     level = rlog.level
     rlog.setLevel(max(level, logging.WARNING))
