@@ -58,8 +58,9 @@ edges of the geometry blend the colours on both sides (the numpy path
 samples each pixel centre once); the body is drawn over a transparent
 background and composited with the multisampled coverage (alpha), in linear
 colour. OSMesa does not multisample (pyrender draws into its single-sample
-RGB default framebuffer; coverage then comes from the depth buffer). Region images of the same scene come
-from :meth:`ColorRenderer.render_labels` (``SEG`` mode: exact labels).
+RGB default framebuffer; coverage then comes from the depth buffer). Region
+images of the same scene come from :meth:`ColorRenderer.render_labels`
+(``SEG`` mode: exact labels).
 """
 
 from __future__ import annotations
@@ -91,6 +92,11 @@ TEXELS_PER_PIXEL = 2.5
 MSAA_REACH_PX = 0.5
 FOOTPRINT_RANGE = 2.0
 ATLAS_MARGIN = 1 + int(np.ceil(MSAA_REACH_PX * TEXELS_PER_PIXEL * FOOTPRINT_RANGE))
+
+
+def atlas_margin(footprint: float, texel: float) -> int:
+    """Gutter texels for atlases of ``texel`` (m) seen at ``footprint`` (m per pixel)."""
+    return 1 + int(np.ceil(MSAA_REACH_PX * footprint / texel * FOOTPRINT_RANGE - 1e-9))
 #: Largest atlas side (texels); llvmpipe and current GPUs take 16384.
 MAX_ATLAS_SIDE = 8192
 #: Subject distance (m) for the nominal footprint when the cameras do not
@@ -382,7 +388,8 @@ class ColorRenderer:
         import pyrender
 
         self._pyrender = pyrender
-        self.atlases = [build_atlas(v, f, self.texel) for v, f in meshes]
+        margin = atlas_margin(self.footprint, self.texel)
+        self.atlases = [build_atlas(v, f, self.texel, margin) for v, f in meshes]
         self._build_body_scene(textures)
         self.backgrounds = self._render_backgrounds(list(background))
         log.info("render colour: pyrender %s, %d parts (%d texels, texel %.1f mm, footprint %.1f mm), "
@@ -494,6 +501,13 @@ class ColorRenderer:
     def render_layers(self, T_world_part: np.ndarray, cam_index: int) -> tuple[np.ndarray, np.ndarray]:
         """The body alone in view ``cam_index``: colour (H, W, 3) float32 BGR (linear,
         un-premultiplied; 0 where uncovered) and coverage (H, W) float32 in [0, 1]."""
+        fg, alpha, v, u = self._layers(T_world_part, cam_index)
+        out = np.zeros(alpha.shape + (3,), np.float32)
+        out[v, u] = fg
+        return out, alpha
+
+    def _layers(self, T_world_part, cam_index):
+        """Covered pixels only: (N, 3) linear BGR, (H, W) coverage, (N,) rows, (N,) columns."""
         pr = self._pyrender
         T, i = self._check(T_world_part, cam_index)
         flags = pr.RenderFlags.RGBA | (pr.RenderFlags.FLAT if self.shading == "flat" else 0)
@@ -503,12 +517,11 @@ class ColorRenderer:
             alpha = rgba[..., 3].astype(np.float32) / 255.0
         else:  # OSMesa draws into its default framebuffer (RGB, one sample): coverage from depth
             alpha = (depth > 0).astype(np.float32)
-        rgb = rgba[..., 2::-1].astype(np.float32) / 255.0
-        fg = np.divide(rgb, alpha[..., None], out=np.zeros_like(rgb), where=alpha[..., None] > 0)
-        fg = np.minimum(fg, 1.0)
+        v, u = np.nonzero(alpha)
+        fg = np.minimum(rgba[v, u, 2::-1].astype(np.float32) / (255.0 * alpha[v, u, None]), 1.0)
         if self.shading == "lambert":
             fg = np.power(fg, np.float32(GAMMA))
-        return fg, alpha
+        return fg, alpha, v, u
 
     def render(self, T_world_part: np.ndarray, cam_index: int) -> np.ndarray:
         """View ``cam_index`` of the posed parts over the background.
@@ -520,9 +533,11 @@ class ColorRenderer:
         Returns:
             (H, W, 3) float32 BGR in [0, 1].
         """
-        fg, alpha = self.render_layers(T_world_part, cam_index)
-        a = alpha[..., None]
-        return fg * a + self.backgrounds[int(cam_index)] * (1.0 - a)
+        fg, alpha, v, u = self._layers(T_world_part, cam_index)
+        out = self.backgrounds[int(cam_index)].copy()
+        a = alpha[v, u, None]
+        out[v, u] = fg * a + out[v, u] * (1.0 - a)
+        return out
 
     def render_labels(self, T_world_part: np.ndarray, cam_index: int) -> np.ndarray:
         """Region image of the same scene: (H, W) uint8, 0 background, j + 1 part j (SEG mode, exact)."""

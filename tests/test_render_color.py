@@ -54,19 +54,22 @@ PBR_TOL = 3.0 * LEVEL
 LAMBERT_TOL = 5.0 * LEVEL  # measured 3.4 levels
 #: Default body vs the numpy colour path on part interiors (pixels whose 3x3
 #: neighbourhood is one part in both region images), in grey levels. Measured
-#: (EGL/llvmpipe, seed 7, the arms-raised bench pose, 4 ring views 320x240):
-#: flat median 0.6, p95 19; lambert median 3.5, p95 33. The medians are the
-#: smooth parts of the patterns; the p95s are the patterns' step edges
-#: (EDGE_SHARPNESS: ~2 mm wide), which one path point-samples per pixel and
-#: the other reconstructs bilinearly from texels of ~5 mm, and, with lambert,
-#: the normals: the coarse meshes' vertex normals tilt up to 45 deg at the cap
-#: rings, pyrender interpolates them per triangle, the numpy path blends the
-#: nearest four vertices' normals (visible bands). A wrong atlas, gamma or
-#: light direction gives medians of 10-50 levels.
+#: (EGL/llvmpipe and OSMesa alike; 4 ring views 320x240, both bench poses,
+#: texture seeds 1-4 and 7): flat median 0.5-0.8, p95 6-15; lambert median
+#: 1.8-2.8, p95 19-31 (this test, seed 7, arms raised: 0.55 / 6.0 and 1.8 / 19.4).
+#: The medians are the smooth parts of the patterns. The p95s are the
+#: patterns' step edges (textures.EDGE_SHARPNESS: ~2 mm wide), which the numpy
+#: path point-samples at each pixel centre and GL reconstructs bilinearly from
+#: ~5 mm texels; with lambert also the normals: the coarse meshes' vertex
+#: normals tilt up to 45 deg at the cap rings, pyrender interpolates them
+#: across each triangle, the numpy path blends the nearest four vertices'
+#: normals (it shows bands; with a constant albedo the unlit sides agree to
+#: 0.1 level, the lit sides differ by 3-8 levels median). A wrong atlas, gamma
+#: or light gives medians of 10-50 levels.
 FLAT_MEDIAN_TOL = 1.5
-FLAT_P95_TOL = 28.0
-LAMBERT_MEDIAN_TOL = 6.0
-LAMBERT_P95_TOL = 42.0
+FLAT_P95_TOL = 12.0
+LAMBERT_MEDIAN_TOL = 4.0
+LAMBERT_P95_TOL = 30.0
 #: Off the silhouettes every pixel must carry its part's colour exactly (these
 #: few levels are the 8-bit texture and read-back rounding).
 PART_COLOR_TOL = 3.0 * LEVEL

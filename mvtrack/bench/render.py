@@ -6,6 +6,13 @@ in its own subprocess (PyOpenGL fixes its platform per process). Times are
 the best of several batches after a warm-up (the least disturbed by other
 load on a shared machine); JIT compile, shader compile and mesh upload are
 excluded and reported separately as start-up.
+
+Colour views (the simulator's, :meth:`mvtrack.simulate.Scene.shade`: the
+default body in its outfit in the textured room, lambert shading) are a
+second table: the numpy path in this process, pyrender
+(:mod:`mvtrack.render_color`) on each GL platform in its own subprocess;
+start-up there includes baking the textures and drawing the room once per
+camera.
 """
 
 from __future__ import annotations
@@ -25,6 +32,10 @@ N_CAMERAS = 4
 BATCHES = 7
 FRAMES_PER_BATCH = 10
 GL_BACKENDS = ("egl", "osmesa")
+#: Colour views are slower (numpy path): fewer, shorter batches.
+COLOR_BATCHES = 3
+COLOR_FRAMES_PER_BATCH = 4
+COLOR_SEED = 0
 SUBPROCESS_TIMEOUT_S = 600
 
 
@@ -88,11 +99,53 @@ def measure(backend: str) -> list[dict]:
     return results
 
 
-def _measure_subprocess(backend: str) -> list[dict] | str:
+def measure_color(renderer: str) -> list[dict]:
+    """Time the simulator's colour views in this process: ``renderer`` ``numpy``, or
+    ``egl`` / ``osmesa`` for pyrender on that platform; one dict per image size."""
+    from ..body import load_default_body
+    from ..simulate import Appearance, Scene
+
+    body = load_default_body()
+    poses = bench_poses(body)
+    results = []
+    for size in SIZES:
+        t0 = time.perf_counter()
+        if renderer == "numpy":
+            scene = Scene(body, bench_cameras(size), Appearance(), np.random.default_rng(COLOR_SEED),
+                          backend="numba")
+        else:
+            scene = Scene(body, bench_cameras(size), Appearance(), np.random.default_rng(COLOR_SEED),
+                          backend=renderer, renderer="pyrender")
+        for i in range(N_CAMERAS):
+            scene.shade(i, poses[0], labels=False)
+        startup = time.perf_counter() - t0
+        view_ms, frame_ms = [], []
+        for _ in range(COLOR_BATCHES):
+            t = time.perf_counter()
+            for k in range(COLOR_FRAMES_PER_BATCH):
+                scene.shade(k % N_CAMERAS, poses[k % len(poses)], labels=False)
+            view_ms.append((time.perf_counter() - t) / COLOR_FRAMES_PER_BATCH * 1e3)
+            t = time.perf_counter()
+            for k in range(COLOR_FRAMES_PER_BATCH):
+                for i in range(N_CAMERAS):
+                    scene.shade(i, poses[k % len(poses)], labels=False)
+            frame_ms.append((time.perf_counter() - t) / COLOR_FRAMES_PER_BATCH * 1e3)
+        if renderer == "numpy":
+            device = "CPU (numpy)"
+        else:
+            from ..render import gl_context
+
+            device = gl_context().gl_renderer.split(" / ")[0]
+        results.append({"backend": renderer, "device": device, "size": list(size), "view_ms": float(np.min(view_ms)),
+                         "frame_ms": float(np.min(frame_ms)), "startup_s": startup})
+    return results
+
+
+def _measure_subprocess(backend: str, color: bool = False) -> list[dict] | str:
     env = dict(os.environ)
     env.pop("PYOPENGL_PLATFORM", None)
     try:
-        proc = subprocess.run([sys.executable, "-m", __name__, "--backend", backend],
+        proc = subprocess.run([sys.executable, "-m", __name__, "--backend", backend] + (["--color"] if color else []),
                               capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S, env=env)
     except subprocess.TimeoutExpired:
         return f"timed out after {SUBPROCESS_TIMEOUT_S} s"
@@ -121,13 +174,34 @@ def run(report) -> None:
     report(f"Region + depth rendering (default body, {n_tri} triangles, {N_CAMERAS} views, "
            f"{os.cpu_count()} CPUs)", ["backend", "device", "size", "ms / view", f"ms / {N_CAMERAS}-view frame",
                                       "start-up s (incl. JIT/shaders)"], rows)
+    run_color(report)
+
+
+def run_color(report) -> None:
+    """The colour table: numpy path here, pyrender per GL platform in subprocesses."""
+    rows = []
+    measured = {"numpy": measure_color("numpy")}
+    for b in GL_BACKENDS:
+        measured[b] = _measure_subprocess(b, color=True)
+    for name, res in measured.items():
+        label = name if name == "numpy" else f"pyrender-{name}"
+        if isinstance(res, str):
+            rows.append([label, "-", "-", "-", "-", f"unavailable: {res}"])
+            continue
+        for r in res:
+            rows.append([label, r["device"], f"{r['size'][0]}x{r['size'][1]}", r["view_ms"], r["frame_ms"],
+                         f"{r['startup_s']:.2f}"])
+    report(f"Colour views of the simulator (textured default body in the room, lambert, {N_CAMERAS} views, "
+           f"{os.cpu_count()} CPUs)", ["renderer", "device", "size", "ms / view", f"ms / {N_CAMERAS}-view frame",
+                                      "start-up s (incl. texture bake, room)"], rows)
 
 
 def _main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="time one render backend; JSON on stdout")
     ap.add_argument("--backend", required=True)
+    ap.add_argument("--color", action="store_true", help="time the simulator's colour views instead")
     args = ap.parse_args(argv)
-    print(json.dumps(measure(args.backend)))
+    print(json.dumps(measure_color(args.backend) if args.color else measure(args.backend)))
     return 0
 
 
