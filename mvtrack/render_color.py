@@ -6,17 +6,19 @@ solid textures evaluated per pixel). :class:`ColorRenderer` draws the same
 scene with pyrender off-screen:
 
 - **Parts**: each part is a textured mesh. Its texture image is an *atlas*
-  (:func:`build_atlas`): every triangle is laid flat, true to scale, in its
-  own rectangle of texels with a gutter of :data:`ATLAS_MARGIN` texels, and
-  each texel holds the part's solid texture evaluated at the texel's point on
-  the triangle's plane (gutter texels: the plane just beyond the edge, so
+  (:func:`build_atlas`): every triangle is laid flat, true to scale, in a
+  rectangle of texels (alone, or unfolded with the neighbour across its
+  longest edge) with a gutter of :data:`ATLAS_MARGIN` texels, and each texel
+  holds the part's solid texture evaluated at the texel's point on the
+  triangle's plane (gutter texels: the plane just beyond the edge, so
   bilinear filtering at an edge, and multisampled pixels shaded at a centre
-  outside the triangle, read the continued pattern, not a neighbour's). Texel size: the nominal pixel footprint (m per pixel at the
-  subject) over :data:`TEXELS_PER_PIXEL`; the solid textures are baked with
-  that footprint, so their own anti-aliasing fade (:func:`textures.fade`) is
-  the one the numpy path applies at that distance. The atlas is sampled
+  outside the triangle, read the continued pattern, not a neighbour's).
+  Texel size: the nominal pixel footprint (m per pixel at the subject) over
+  :data:`TEXELS_PER_PIXEL`; the solid textures are baked with that
+  footprint, so their own anti-aliasing fade (:func:`textures.fade`) is the
+  one the numpy path applies at that distance. The atlas is sampled
   bilinearly without mipmaps (coarse mip levels would blend neighbouring
-  triangles' rectangles).
+  charts' rectangles).
 - **Background**: flat textured rectangles (:class:`TexturedQuad`, e.g. the
   room as a textured box, :func:`room_quads`), drawn unlit (``FLAT``, their
   texture is the final colour, static shading baked in) and mipmapped, once
@@ -183,19 +185,21 @@ class Atlas:
 
 def build_atlas(vertices: np.ndarray, faces: np.ndarray, texel: float,
                 margin: int = ATLAS_MARGIN) -> Atlas:
-    """Lay every triangle of a mesh flat in its own rectangle of a texture atlas.
+    """Lay every triangle of a mesh flat in a texture atlas, true to scale.
 
     Args:
         vertices: (V, 3) mesh vertices; faces: (F, 3) vertex indices.
         texel: texel size in metres (isometric: the same on every triangle).
-        margin: gutter texels on each side of a triangle's rectangle.
+        margin: gutter texels on each side of a chart's rectangle.
 
-    Each triangle's longest edge runs along the image's u axis from the
-    rectangle's corner, its third vertex above it (image rows); rectangles are
-    packed in shelves (tallest first). A texel's point is the point of the
-    triangle's plane under the texel centre (inside or just outside the
-    triangle). Raises :class:`RenderError` if the atlas would exceed
-    :data:`MAX_ATLAS_SIDE`.
+    Charts: two triangles whose longest edge is the same mesh edge (the two
+    halves of a quad of a cylinder strip) are unfolded about it into one
+    rectangle, every other triangle gets its own; the longest edge runs along
+    the image's u axis, one apex on each side of it (image rows). Rectangles
+    are packed in shelves (tallest first). A texel's point is the point of its
+    triangle's plane (the one on its side of the edge) under the texel centre,
+    inside the triangle or just beyond it. Raises :class:`RenderError` if the
+    atlas would exceed :data:`MAX_ATLAS_SIDE`.
     """
     import trimesh
 
@@ -221,13 +225,31 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, texel: float,
     any_perp = np.cross(e_u, np.where(np.abs(e_u[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
     any_perp /= np.maximum(np.linalg.norm(any_perp, axis=1, keepdims=True), 1e-15)
     e_v = np.where(cv[:, None] > 1e-15, perp / np.maximum(cv, 1e-15)[:, None], any_perp)
-    rw = np.ceil(L / texel).astype(np.int64) + 2 * margin
-    rh = np.ceil(cv / texel).astype(np.int64) + 2 * margin
+    # charts: (upper triangle, lower triangle or -1); the lower one runs its edge b -> a
+    partner = {}
+    for k, (i0, i1) in enumerate(Fr[:, :2]):
+        partner.setdefault((int(i0), int(i1)), k)
+    charts, used = [], np.zeros(len(F), bool)
+    for k, (i0, i1) in enumerate(Fr[:, :2]):
+        if used[k]:
+            continue
+        m = partner.get((int(i1), int(i0)), -1)
+        if m < 0 or used[m] or m == k:
+            m = -1
+        used[k] = True
+        if m >= 0:
+            used[m] = True
+        charts.append((k, m))
+    up = np.array([k for k, _ in charts])
+    lo = np.array([m for _, m in charts])
+    cv_lo = np.where(lo >= 0, cv[np.maximum(lo, 0)], 0.0)
+    rw = np.ceil(L[up] / texel).astype(np.int64) + 2 * margin
+    rh = np.ceil((cv[up] + cv_lo) / texel).astype(np.int64) + 2 * margin
     # shelf packing, tallest rectangles first
     total = float(np.sum(rw * rh))
     side = int(max(rw.max(), np.ceil(np.sqrt(total * 1.1))))
-    x0 = np.zeros(len(F), np.int64)
-    y0 = np.zeros(len(F), np.int64)
+    x0 = np.zeros(len(charts), np.int64)
+    y0 = np.zeros(len(charts), np.int64)
     x = y = shelf = 0
     for k in np.argsort(-rh, kind="stable"):
         if x + rw[k] > side:
@@ -240,19 +262,30 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, texel: float,
     if max(side, height) > MAX_ATLAS_SIDE:
         raise RenderError(f"texture atlas of {side}x{height} texels exceeds {MAX_ATLAS_SIDE} "
                           f"(texel {texel * 1e3:.2f} mm too fine for this mesh)")
-    # vertex texture coordinates (image pixels, x right, y down; GL v = 1 - y / h)
-    px = np.stack([x0 + margin, x0 + margin + L / texel, x0 + margin + cu / texel], axis=1)
-    py = np.stack([y0 + margin, y0 + margin, y0 + margin + cv / texel], axis=1)
-    uv = np.stack([px / side, 1.0 - py / height], axis=2).reshape(-1, 2)
-    # texel points: the plane of each triangle under its rectangle's texel centres
+    # vertex texture coordinates (image pixels, x right, y down; GL v = 1 - y / h) and texel points
+    px = np.zeros((len(F), 3))
+    py = np.zeros((len(F), 3))
     rows, cols, pts = [], [], []
-    for k in range(len(F)):
-        jj, ii = np.meshgrid(np.arange(rw[k]), np.arange(rh[k]))
-        su = (jj.ravel() + 0.5 - margin) * texel
-        sv = (ii.ravel() + 0.5 - margin) * texel
-        rows.append(y0[k] + ii.ravel())
-        cols.append(x0[k] + jj.ravel())
-        pts.append(a[k] + su[:, None] * e_u[k] + sv[:, None] * e_v[k])
+    for n, (k, m) in enumerate(charts):
+        xa = x0[n] + margin                       # the edge's start (vertex a of the upper triangle)
+        ye = y0[n] + margin + cv_lo[n] / texel    # the edge's row
+        px[k] = [xa, xa + L[k] / texel, xa + cu[k] / texel]
+        py[k] = [ye, ye, ye + cv[k] / texel]
+        jj, ii = np.meshgrid(np.arange(rw[n]), np.arange(rh[n]))
+        jj, ii = jj.ravel(), ii.ravel()
+        su = (x0[n] + jj + 0.5 - xa) * texel      # along the edge from a[k]
+        sv = (y0[n] + ii + 0.5 - ye) * texel      # > 0: the upper triangle's side
+        p = a[k] + su[:, None] * e_u[k] + sv[:, None] * e_v[k]
+        if m >= 0:
+            # the lower triangle's edge runs b[k] -> a[k]: its u is L - su, its v is -sv
+            px[m] = [xa + L[k] / texel, xa, xa + (L[k] - cu[m]) / texel]
+            py[m] = [ye, ye, ye - cv[m] / texel]
+            below = sv < 0
+            p[below] = a[m] + (L[k] - su[below, None]) * e_u[m] - sv[below, None] * e_v[m]
+        rows.append(y0[n] + ii)
+        cols.append(x0[n] + jj)
+        pts.append(p)
+    uv = np.stack([px / side, 1.0 - py / height], axis=2).reshape(-1, 2)
     return Atlas(positions=V[Fr].reshape(-1, 3).astype(np.float32),
                  normals=normals_v[Fr].reshape(-1, 3).astype(np.float32),
                  uv=uv.astype(np.float32), size=(side, height), texel_rows=np.concatenate(rows),

@@ -15,7 +15,6 @@ picks (EGL, else OSMesa); a missing platform fails the tests.
 
 from __future__ import annotations
 
-import sys
 
 import cv2
 import numpy as np
@@ -156,7 +155,7 @@ def analytic_truth(cam: Camera, T_quad: np.ndarray):
     K = cam.K
     R, c = T_quad[:3, :3], T_quad[:3, 3]
     n = R[:, 2]
-    hits, cells, inside = [], [], []
+    cells, inside = [], []
     for du in (-EDGE_PX, 0.0, EDGE_PX):
         for dv in (-EDGE_PX, 0.0, EDGE_PX):
             u, v = np.meshgrid(np.arange(w) + du, np.arange(h) + dv)
@@ -262,8 +261,10 @@ def test_atlas_lays_triangles_flat_at_true_scale():
     fx, fy = (x - x0)[:, None], (y - y0)[:, None]
     got = (img[y0, x0] * (1 - fx) * (1 - fy) + img[y0, x0 + 1] * fx * (1 - fy)
            + img[y0 + 1, x0] * (1 - fx) * fy + img[y0 + 1, x0 + 1] * fx * fy)
-    # bilinear error of a 20 rad/m sine on 4 mm texels: (20 * 0.004)^2 / 8 * 0.5 ~ 4e-4
-    assert np.abs(got - f(p)).max() < 2e-3
+    # bilinear error of a 20 rad/m sine on 4 mm texels, (20 * 0.004)^2 / 8 * 0.5 ~ 4e-4, and
+    # near the edge two paired triangles share, texels of the neighbour's plane (the hand's
+    # ellipsoid folds there): measured 2.1e-3; half a texel off gives 0.02, a texel 0.04
+    assert np.abs(got - f(p)).max() < 3e-3
     # isometric: every triangle's uv edges are its 3D edges over the texel
     e3 = np.linalg.norm(np.diff(A.positions.reshape(F, 3, 3), axis=1), axis=2)
     e2 = np.linalg.norm(np.diff(A.uv.reshape(F, 3, 2) * [w, h], axis=1), axis=2)
