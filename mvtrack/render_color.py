@@ -31,6 +31,11 @@ scene with pyrender off-screen:
   crossing and the OSMesa viewport handling are :mod:`mvtrack.render`'s
   (:func:`~mvtrack.render.gl_context`, :func:`~mvtrack.render.gl_camera_pose`,
   :func:`~mvtrack.render.gl_intrinsics`, :func:`~mvtrack.render.set_viewport`).
+  Renderers drawn alternately share that one context, and pyrender then
+  re-uploads the meshes and textures of the scene being drawn (correct,
+  slower): the simulator takes its region images from this renderer's scene
+  (:meth:`ColorRenderer.render_labels`) rather than from a second pyrender
+  :class:`~mvtrack.render.Renderer`.
 
 Shading (``shading=``):
 
