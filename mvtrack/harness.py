@@ -66,9 +66,11 @@ class Scenario:
                           noise=self.noise, calibration="none", codec=self.codec)
 
 
-#: The fast motions of the issue (kicks, punches, spins at 60-120 frames/s).
+#: The motions of the issue's recordings: the fast ones (kicks, punches, spins at 60-120
+#: frames/s), a cartwheel at 60 and a walk at 30 (docs/robustness.md).
 FAST = (Scenario("punch60", "punch", 60.0), Scenario("kick60", "kick", 60.0), Scenario("spin120", "spin", 120.0),
-        Scenario("kick120", "kick", 120.0))
+        Scenario("kick120", "kick", 120.0), Scenario("cartwheel60", "cartwheel", 60.0),
+        Scenario("walk30", "walk", 30.0))
 #: The long sequence (concatenated built-in clips, fast ones included), 4 cameras.
 LONG = Scenario("long3000", "long", 60.0, 3000, seed=3)
 

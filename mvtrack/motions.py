@@ -16,6 +16,10 @@ a small procedural animation engine turns into poses at any frame rate:
   reach (a smoothed lower envelope), less a keyed crouch. So feet never pass
   through the floor, planted feet do not slide, and knees bend as needed.
 
+The cartwheel (:func:`cartwheel`) keys its joints the same way but places the
+root by rolling without slipping over the lowest vertex: hands carry the body
+through its inverted phase.
+
 Tracks are interpolated with monotone cubic (PCHIP) curves: no overshoot, so
 the interpolated values stay within the keys (and the joint limits), and
 every key at a local extremum has zero velocity.
@@ -1134,6 +1138,156 @@ spin_kick = spin
 
 
 # ---------------------------------------------------------------------------
+# cartwheel: a sideways roll through hands-down inverted support
+
+#: Cartwheel timing (s): natural duration; the roll about the forward axis
+#: runs from CARTWHEEL_ROLL_S[0] to CARTWHEEL_ROLL_S[1].
+CARTWHEEL_DURATION = 1.5
+#: The roll about the forward axis (deg; negative rolls the head towards the
+#: subject's left, +y, the direction of travel): from CARTWHEEL_ROLL_S[0] to
+#: [1], its rate eased in (the lean: slow while the body is tall over one
+#: foot) and out over CARTWHEEL_ROLL_RAMP_S, about 330 deg/s in between.
+CARTWHEEL_ROLL_S = (0.06, 1.46)
+CARTWHEEL_ROLL_RAMP_S = (0.4, 0.25)
+
+
+def _cartwheel_roll_keys(step: float = 0.04) -> tuple:
+    """(t, roll deg) keys of the roll: its rate a plateau with cosine ramps, integrated."""
+    t0, t1 = CARTWHEEL_ROLL_S
+    r_in, r_out = CARTWHEEL_ROLL_RAMP_S
+    tt = np.linspace(t0, t1, int(round((t1 - t0) / 0.001)) + 1)
+    rate = ((0.5 - 0.5 * np.cos(np.pi * np.clip((tt - t0) / r_in, 0, 1)))
+            * (0.5 - 0.5 * np.cos(np.pi * np.clip((t1 - tt) / r_out, 0, 1))))
+    ang = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(tt))])
+    ang *= -360.0 / ang[-1]
+    keys = np.arange(t0, t1 + 1e-9, step)
+    keys[-1] = t1
+    vals = np.interp(keys, tt, ang)
+    return ((0.0, 0.0),) + tuple((float(k), float(v)) for k, v in zip(keys, vals)) + ((CARTWHEEL_DURATION, -360.0),)
+
+
+CARTWHEEL_ROLL = _cartwheel_roll_keys()
+
+#: Arm elevation in the frontal plane (deg from hanging; 180 = straight up),
+#: per side: both go overhead, the leading (left) arm reaches down towards
+#: the floor as the body bends into it, the trailing (right) arm as the body
+#: comes up over the right foot, and both end overhead (a gymnast's finish).
+CARTWHEEL_ARMS = {"l": ((0.0, 6.0), (0.24, 165.0), (0.5, 125.0), (0.82, 170.0), (1.5, 166.0)),
+                  "r": ((0.0, 6.0), (0.24, 165.0), (0.82, 170.0), (1.1, 125.0), (1.4, 166.0), (1.5, 166.0))}
+#: Hip abduction (deg) of the leading (left) and trailing (right) legs.
+CARTWHEEL_LEGS = {"l": ((0.0, 0.0), (0.04, 0.0), (0.2, 20.0), (0.5, 40.0), (0.75, 44.0), (1.0, 45.0),
+                        (1.24, 32.0), (1.5, 2.0)),
+                  "r": ((0.0, 0.0), (0.3, 0.0), (0.6, 42.0), (0.9, 48.0), (1.1, 46.0), (1.34, 4.0),
+                        (1.5, 2.0))}
+#: Knee flexion (deg): nearly straight, softer at push-off and landing.
+CARTWHEEL_KNEES = {"l": ((0.0, 4.0), (0.3, 6.0), (0.5, 18.0), (0.7, 6.0), (1.2, 6.0), (1.5, 4.0)),
+                   "r": ((0.0, 4.0), (0.5, 8.0), (0.8, 5.0), (1.1, 16.0), (1.35, 10.0), (1.5, 4.0))}
+#: Lateral bend (deg, rx) of chest and waist: the chest bends into the
+#: leading side (negative: towards the left) and the pelvis tilts the leading
+#: leg up to meet it, so that the hand reaches the floor about 1 m from the
+#: foot; straight through the handstand; the mirror image to come up.
+CARTWHEEL_BEND = {"chest": ((0.0, 0.0), (0.14, 0.0), (0.42, -32.0), (0.58, -28.0), (0.82, 0.0), (1.0, 28.0),
+                            (1.12, 32.0), (1.36, 0.0), (1.5, 0.0)),
+                  "waist": ((0.0, 0.0), (0.12, 0.0), (0.36, 23.0), (0.56, 20.0), (0.82, 0.0), (1.0, -20.0),
+                            (1.12, -23.0), (1.36, 0.0), (1.5, 0.0))}
+#: Default facing direction (deg): the cartwheel travels along the diagonal
+#: between two cameras of the default ring, where all four views see it.
+CARTWHEEL_HEADING = 45.0
+
+
+def cartwheel(body: Body, n_frames: int, fps: float, rng: np.random.Generator | None = None, *,
+              speed: float = 1.0, jitter: float = 1.0, heading: float = CARTWHEEL_HEADING,
+              centre=(0.0, 0.0), **_) -> list[Pose]:
+    """A cartwheel to the left: stand, arms up, roll sideways over the hands, land, stand (1.5 s).
+
+    The body rotates 360 degrees about its forward axis (``heading``, deg)
+    and travels about 3 m towards its left, the path centred on ``centre``
+    (world x, y): the left leg lifts sideways, the body leans over it
+    onto the left foot, bends sideways down onto the left hand, then the right
+    hand, passes through an inverted straddle (arms overhead, legs spread),
+    lands on the right foot, comes upright on it and sets the left foot down,
+    arms still overhead (a gymnast's finish).
+
+    Contacts are not scripted: the limbs and the roll are keyed in the body
+    frame, and the root follows from the floor by rolling without slipping
+    (a rimless wheel whose spokes are the four limbs): every frame the lowest
+    vertex touches the floor, and the vertex in contact does not move
+    horizontally from one frame to the next. So nothing passes through the
+    floor, something always touches it, and support passes foot, hand, hand,
+    foot as the geometry dictates.
+    """
+    _require(body, "cartwheel")
+    if n_frames < 1:
+        raise InputError(f"motion: expected at least 1 frame, got {n_frames}")
+    if not fps > 0 or not speed > 0:
+        raise InputError(f"motion: fps and speed must be positive, got fps={fps}, speed={speed}")
+    idx = body.index
+    F = int(n_frames)
+    dur = CARTWHEEL_DURATION
+    warp = _time_warp(rng if jitter > 0 else None, dur, JITTER_TIME * jitter)
+    t = np.minimum(np.arange(F) * speed / fps, dur)
+
+    def track(rows, sigma_deg=0.0):
+        a = np.asarray(rows, float)
+        v = curve(warp(a[:, 0]), a[:, 1:])(t)
+        if rng is not None and jitter > 0 and sigma_deg > 0:
+            v = v + _smooth_noise(rng, dur, v.shape[1], np.full(v.shape[1], sigma_deg * jitter))(t)
+        return v[:, 0] if v.shape[1] == 1 else v
+
+    P = len(body.parts)
+    R = np.tile(np.eye(3), (F, P, 1, 1))
+    zero = np.zeros(F)
+    roll = track(CARTWHEEL_ROLL)
+    pitch_fwd = track(((0.0, 2.0), (0.5, 6.0), (1.2, 6.0), (1.5, 2.0)), JITTER_DEG)
+    R[:, idx["abdomen"]] = angles_to_matrices(np.stack([roll, pitch_fwd, np.full(F, heading)], 1), root=True)
+    for name, rows in CARTWHEEL_BEND.items():
+        lo, hi = JOINT_LIMITS_DEG[name][0]
+        rx = np.clip(track(rows, JITTER_DEG), lo, hi)
+        R[:, idx[name]] = angles_to_matrices(np.stack([rx, zero, zero], 1))
+    # the head turns a little towards the hands while it leans in, looks through the arms when inverted
+    head = np.stack([track(((0.0, 0.0), (0.3, 0.0), (0.5, -15.0), (0.82, 0.0), (1.1, 12.0), (1.4, 0.0),
+                            (1.5, 0.0)), JITTER_DEG),
+                     track(((0.0, 0.0), (0.3, 5.0), (0.8, 15.0), (1.3, 5.0), (1.5, 0.0)), JITTER_DEG),
+                     track(((0.0, 0.0), (0.4, 20.0), (0.8, 10.0), (1.2, -10.0), (1.5, 0.0)), JITTER_DEG)], 1)
+    R[:, idx["head"]] = angles_to_matrices(np.clip(head, [l[0] for l in JOINT_LIMITS_DEG["head"]],
+                                                   [l[1] for l in JOINT_LIMITS_DEG["head"]]))
+    for side, sgn in (("r", -1.0), ("l", 1.0)):
+        # arms straight up the sides in the frontal plane, elbows nearly locked
+        el = track(CARTWHEEL_ARMS[side], JITTER_DEG)
+        R[:, idx[f"upper_arm_{side}"]] = angles_to_matrices(np.stack([sgn * np.minimum(el, 172.0), zero, zero], 1))
+        elbow = -track(((0.0, 12.0), (0.3, 6.0), (1.5, 6.0)), 1.0)
+        R[:, idx[f"forearm_{side}"]] = angles_to_matrices(
+            np.stack([np.full(F, sgn * 6.0), np.minimum(elbow, 0.0), np.full(F, -sgn * 10.0)], 1))
+        ab = np.clip(track(CARTWHEEL_LEGS[side], JITTER_DEG), 0.0, 60.0)
+        R[:, idx[f"thigh_{side}"]] = angles_to_matrices(np.stack([sgn * ab, zero, zero], 1))
+        knee = np.clip(track(CARTWHEEL_KNEES[side], 1.0), 0.0, 40.0)
+        R[:, idx[f"shin_{side}"]] = angles_to_matrices(np.stack([zero, knee, zero], 1))
+    # the root from the floor: roll without slipping over the lowest vertex
+    T = fk_batch(body, R, np.zeros((F, 3)))
+    V = world_vertices(body, T)  # (F, V, 3) relative to the root
+    low = np.argmin(V[:, :, 2], axis=1)
+    t_root = np.zeros((F, 3))
+    t_root[:, 2] = -V[np.arange(F), low, 2]
+    for f in range(1, F):
+        a = low[f]
+        t_root[f, :2] = t_root[f - 1, :2] - (V[f, a, :2] - V[f - 1, a, :2])
+    # centre the path (the travel the whole script would cover, whatever n_frames)
+    full = _cartwheel_travel(body, heading) if F < 2 or t[-1] < dur else t_root[-1, :2] - t_root[0, :2]
+    shift = np.asarray(centre, float) - 0.5 * full
+    if rng is not None and jitter > 0:
+        shift = shift + JITTER_M * jitter * rng.standard_normal(2)
+    t_root[:, :2] += shift - t_root[0, :2]
+    return arrays_to_poses(R, t_root)
+
+
+def _cartwheel_travel(body: Body, heading: float) -> np.ndarray:
+    """(2,) root displacement of the whole (unjittered) cartwheel at 60 frames/s."""
+    n = int(round(CARTWHEEL_DURATION * 60.0)) + 1
+    p = cartwheel(body, n, 60.0, None, heading=heading)
+    return p[-1].t_root[:2] - p[0].t_root[:2]
+
+
+# ---------------------------------------------------------------------------
 # long sequences: clips joined by smooth transitions
 
 #: Shortest transition between two clips (s), and the turning rate (deg/s)
@@ -1297,6 +1451,8 @@ MOTIONS: dict[str, MotionSpec] = {
     "punch": MotionSpec(punch, 3.6, 60.0, "jab, cross, hook, uppercut (fists ~11 m/s)"),
     "kick": MotionSpec(kick, 3.5, 60.0, "front kick and roundhouse (foot ~11 m/s)"),
     "spin": MotionSpec(spin, 2.8 - (1 - SPIN_TEMPO) * 0.8, 120.0, "spinning hook kick (foot ~11 m/s)"),
+    "cartwheel": MotionSpec(cartwheel, CARTWHEEL_DURATION, 60.0,
+                            "cartwheel to the left through inverted hand support"),
     "long": MotionSpec(long_sequence, 100.0, 30.0, "built-in clips joined by smooth transitions"),
 }
 MOTIONS["spin_kick"] = MOTIONS["spin"]

@@ -12,7 +12,8 @@ from mvtrack.kinematics import (apply_increment, forward_kinematics, increment_b
 from mvtrack.rotations import euler_to_matrix
 
 #: (motion, fps) pairs checked for plausibility, at the rates issue 10 uses.
-CASES = [("pitch", 30.0), ("walk", 30.0), ("punch", 60.0), ("kick", 60.0), ("spin", 120.0)]
+CASES = [("pitch", 30.0), ("walk", 30.0), ("punch", 60.0), ("kick", 60.0), ("spin", 120.0),
+         ("cartwheel", 60.0)]
 
 
 def _run(body, name, fps, seed=0, seconds=None):
@@ -114,6 +115,19 @@ def test_feet_and_hands_stay_on_or_above_the_floor(body, name, fps):
 def test_joint_angles_stay_within_human_limits(body, name, fps, seed):
     poses = _run(body, name, fps, seed)
     assert M.limit_violations(body, poses) == []
+
+
+@pytest.mark.parametrize("name,fps", CASES)
+def test_rotations_stay_within_the_trackers_joint_limit_prior(body, name, fps):
+    """No part turns further from rest than mvtrack.tracker.JOINT_MAX_ANGLE allows."""
+    from mvtrack.tracker import JOINT_MAX_ANGLE
+
+    R, _ = M.poses_to_arrays(_run(body, name, fps, seed=1))
+    ang = np.arccos(np.clip((np.trace(R, axis1=2, axis2=3) - 1) / 2, -1, 1))
+    for j, part in enumerate(body.parts):
+        for prefix, lim in JOINT_MAX_ANGLE.items():
+            if part.name.startswith(prefix):
+                assert ang[:, j].max() <= lim, (part.name, np.degrees(ang[:, j].max()))
 
 
 @pytest.mark.parametrize("name,fps,marker", [("punch", 60.0, ("hand_r", "hand_l")),
@@ -252,3 +266,73 @@ def test_bad_requests_raise_input_errors(body):
     partial = replace(small, parts=small.parts[:3])
     with pytest.raises(InputError, match="lacks part"):
         M.walk(partial, 10, 30.0)
+
+
+def _lowest_parts(body, T):
+    """(F,) index of the part owning each frame's lowest vertex, and that vertex's index."""
+    V = M.world_vertices(body, T)
+    low = np.argmin(V[:, :, 2], axis=1)
+    offs = np.cumsum([0] + [len(p.vertices) for p in body.parts])
+    return np.searchsorted(offs, low, side="right") - 1, low, V
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_cartwheel_rolls_over_the_hands_and_lands_on_the_other_side(body, seed):
+    fps = 60.0
+    poses = _run(body, "cartwheel", fps, seed)
+    assert len(poses) == 90  # 1.5 s
+    R, t = M.poses_to_arrays(poses)
+    T = M.fk_batch(body, R, t)
+    root = body.index["abdomen"]
+    up = T[:, root, :3, 2]
+    fwd = T[0, root, :3, 0]
+    assert up[0, 2] > 0.98 and up[-1, 2] > 0.98  # upright at both ends
+    assert up[:, 2].min() < -0.95  # through inverted
+    # one full turn about the forward axis, which stays put
+    assert np.abs(T[:, root, :3, 0] @ fwd).min() > 0.95
+    left = np.cross([0.0, 0.0, 1.0], fwd)
+    turn = np.unwrap(np.arctan2(up @ left, up[:, 2]))  # > 0: the head goes towards the left
+    assert abs(np.degrees(turn[-1] - turn[0]) - 360.0) < 5.0
+    # support passes left foot, left hand, right hand, right foot
+    part, low, V = _lowest_parts(body, T)
+    seq = [body.parts[p].name for k, p in enumerate(part) if k == 0 or p != part[k - 1]]
+    order = [seq.index(n) for n in ("shin_l", "forearm_l", "forearm_r")]
+    assert order == sorted(order) and "shin_r" in seq[order[-1]:], seq
+    hands = np.isin(part, [body.index["forearm_l"], body.index["forearm_r"]])
+    assert hands.sum() / fps > 0.3  # hands-down support for a good part of the roll
+    # inverted: arms overhead (hands on the floor, the head between them), legs spread
+    names, mk = _markers(body, poses)
+    inv = up[:, 2] < -0.9
+    hand_z = np.minimum(mk[:, names.index("hand_l"), 2], mk[:, names.index("hand_r"), 2])
+    assert hand_z[inv].max() < 0.1
+    assert np.all(mk[inv, names.index("head_top"), 2] < mk[inv, names.index("abdomen_origin"), 2])
+    th_l = T[:, body.index["thigh_l"], :3, 2]
+    th_r = T[:, body.index["thigh_r"], :3, 2]
+    spread = np.degrees(np.arccos(np.clip(np.sum(th_l * th_r, axis=1), -1, 1)))
+    assert spread[inv].min() > 60.0
+    # travels 2.5-3.5 m towards the left, the path centred in the volume
+    travel = (t[-1, :2] - t[0, :2]) @ left[:2]
+    assert 2.5 < travel < 3.5
+    assert np.linalg.norm(t[:, :2], axis=1).max() < 1.7
+    assert np.ptp(t[:, 2]) > 0.08  # the root height varies
+    # the support does not slide: the lowest vertex keeps still from frame to frame
+    same = low[1:] == low[:-1]
+    step = np.linalg.norm(V[np.arange(1, len(V)), low[1:], :2] - V[np.arange(len(V) - 1), low[1:], :2], axis=1)
+    assert step.max() < 1e-9
+    assert same.mean() > 0.5
+    # continuous, and as fast as a quick gymnast's: hands and feet 10-15 m/s, the root under 8 m/s
+    rel = np.einsum("fpji,fpjk->fpik", T[:-1, :, :3, :3], T[1:, :, :3, :3])
+    ang = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=2, axis2=3) - 1) / 2, -1, 1)))
+    assert ang.max() < 20.0
+    assert np.linalg.norm(np.diff(t, axis=0), axis=1).max() * fps < 8.0
+    for m in ("hand_l", "hand_r", "foot_l", "foot_r"):
+        v = np.linalg.norm(np.diff(mk[:, names.index(m)], axis=0), axis=1) * fps
+        assert 10.0 < v.max() < 15.0, (m, v.max())
+
+
+def test_cartwheel_cut_short_keeps_the_same_path(body):
+    full = M.cartwheel(body, 90, 60.0, None)
+    part = M.cartwheel(body, 40, 60.0, None)
+    np.testing.assert_allclose(np.stack([p.t_root for p in part]), np.stack([p.t_root for p in full[:40]]),
+                               atol=1e-9)
+    assert M.MOTIONS["cartwheel"].fps == 60.0
