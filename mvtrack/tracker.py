@@ -696,38 +696,69 @@ PREFETCH_FRAMES = 3
 
 
 class _Prefetch:
-    """Iterate ``source`` in a background thread through ``fn``; errors re-raised in the caller."""
+    """Iterate ``source`` through ``fn`` in background threads; errors re-raised in the caller.
+
+    Two threads in a pipeline: one decodes (iterates ``source``: OpenCV's decoder), one
+    applies ``fn`` (grey, undistortion, foreground masks) to the frames in order, so the two
+    stages and the solve in the caller share the cores (on the bench walk the reader's two
+    stages take about 7 ms each per frame: one thread for both was the slowest of the loop).
+    The frames and their results are the same as with one thread, in the same order.
+    """
 
     _END = object()
 
     def __init__(self, source, fn, depth: int = PREFETCH_FRAMES):
         self._it = iter(source)
         self._fn = fn
+        self._raw: queue.Queue = queue.Queue(maxsize=depth)
         self._q: queue.Queue = queue.Queue(maxsize=depth)
         self._stop = threading.Event()
+        self._decoder = threading.Thread(target=self._decode, name="mvtrack-decoder", daemon=True)
         self._thread = threading.Thread(target=self._run, name="mvtrack-reader", daemon=True)
+        self._decoder.start()
         self._thread.start()
 
-    def _put(self, item) -> bool:
+    def _put(self, q: queue.Queue, item) -> bool:
         while not self._stop.is_set():
             try:
-                self._q.put(item, timeout=0.1)
+                q.put(item, timeout=0.1)
                 return True
             except queue.Full:
                 continue
         return False
 
-    def _run(self) -> None:
+    def _get(self, q: queue.Queue):
+        while not self._stop.is_set():
+            try:
+                return q.get(timeout=0.1)
+            except queue.Empty:
+                continue
+        return self._END
+
+    def _decode(self) -> None:
         try:
             for item in self._it:
+                if not self._put(self._raw, item):
+                    return
+        except BaseException as exc:  # handed to the consumer, after the frames before it
+            self._put(self._raw, exc)
+            return
+        self._put(self._raw, self._END)
+
+    def _run(self) -> None:
+        while True:
+            item = self._get(self._raw)
+            if item is self._END or isinstance(item, BaseException):
+                self._put(self._q, item)
+                return
+            try:
                 t = time.perf_counter()
                 out = self._fn(item)
-                if not self._put((out, time.perf_counter() - t)):
-                    return
-        except BaseException as exc:  # handed to the consumer
-            self._put(exc)
-            return
-        self._put(self._END)
+            except BaseException as exc:  # handed to the consumer
+                self._put(self._q, exc)
+                return
+            if not self._put(self._q, (out, time.perf_counter() - t)):
+                return
 
     def __iter__(self):
         return self
@@ -743,6 +774,7 @@ class _Prefetch:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5.0)
+        self._decoder.join(timeout=5.0)
 
 
 @dataclass
