@@ -12,7 +12,17 @@ project's own renderer and back-projected). Tables:
 * frames/s of the tracker in this process and the time split per frame
   (render, gradients, equation build, solve, I/O), for 1, 2 and 4 cameras,
   with one iteration on one level and with the defaults;
-* the whole ``mvtrack track`` process on a quad video (start-up included).
+* the whole ``mvtrack track`` process on a quad video (start-up included), with
+  the cost of the key frames per frame (silhouette checks and re-fits, from the
+  ``keyframes`` and ``refit`` timings of the pose lines) and the process with
+  ``--no-refit``; and its start-up split (the ``start-up`` log line of
+  ``mvtrack track``: imports, body meshes, background model, first frame with
+  the numba cache loads).
+
+``MVTRACK_BENCH_BASELINE=DIR`` (a source tree, e.g. a ``git worktree`` of an
+older commit) also runs the process rows with that tree's code, interleaved with
+this tree's runs so that both see the same load. ``MVTRACK_BENCH_TRACK=process``
+runs only the process tables (``python -m mvtrack.bench --only track``).
 
 Numbers on a shared machine move with its load: the tables give the best of a
 few runs, and the frame rates also by CPU time (user + system of the process,
@@ -22,7 +32,9 @@ average at the start is printed with the tables.
 
 from __future__ import annotations
 
+import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -160,33 +172,109 @@ def bench_inprocess(body, cams, Ts, views, options):
     return best
 
 
-def _run_process(args, timeout=PROCESS_TIMEOUT_S) -> tuple[float, float]:
-    """(wall s, CPU s of the child: user + system)."""
+#: The source tree of a baseline to run side by side (see the module docstring).
+ENV_BASELINE = "MVTRACK_BENCH_BASELINE"
+#: ``process``: only the process tables.
+ENV_PARTS = "MVTRACK_BENCH_TRACK"
+
+
+def _run_process(args, timeout=PROCESS_TIMEOUT_S, tree: str | None = None) -> tuple[float, float, str]:
+    """(wall s, CPU s of the child: user + system, its stderr); ``tree``: run that source tree's code."""
     import resource
 
+    env = dict(os.environ, MVTRACK_PROGRESS="0")
+    if tree is not None:
+        env["PYTHONPATH"] = tree
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "mvtrack", "-q", "track", *args], check=True, timeout=timeout,
-                   stdout=subprocess.DEVNULL)
+    p = subprocess.run([sys.executable, "-m", "mvtrack", "track", *args], check=True, timeout=timeout,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env, cwd=tree)
     wall = time.perf_counter() - t
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime), p.stderr
+
+
+#: Start-up parts of the ``start-up`` log line of ``mvtrack track`` (name in the line, column).
+STARTUP_PARTS = (("command line", "command-line imports (s)"), ("imports", "library imports (s)"),
+                 ("body", "body meshes (s)"), ("initial pose and cache warm-up", "initial pose + cache warm-up (s)"),
+                 ("waiting for the background", "background wait (s)"), ("video and output", "video + output (s)"),
+                 ("tracker set-up and first frame", "tracker set-up + first frame (s)"))
+
+
+def startup_split(stderr: str) -> dict:
+    """{part: seconds} of the ``start-up`` log line ({} if there is none: an older tree)."""
+    m = re.search(r"start-up ([0-9.]+) s: (.*) s \(", stderr)
+    if not m:
+        return {}
+    out = {"total": float(m.group(1))}
+    for name, val in re.findall(r"([^,]+?) ([0-9.]+)(?:, |$)", m.group(2)):
+        out[name.strip()] = float(val)
+    return out
+
+
+def keyframe_costs(path: str) -> tuple[float, float, int]:
+    """(key-frame ms per frame: check + re-fits, re-fit ms per frame, re-fits) of a pose file."""
+    kf = rf = 0.0
+    n = refits = 0
+    with open(path) as f:
+        for line in f:
+            t = json.loads(line).get("timings", {})
+            n += 1
+            kf += t.get("keyframes", t.get("refit", 0.0))
+            rf += t.get("refit", 0.0)
+            refits += "refit" in t
+    return kf / max(n, 1), rf / max(n, 1), refits
+
+
+def write_process_inputs(tmp: str, codecs=("ffv1", "mjpg"), body=None, Ts=None, views4=None) -> dict:
+    """The process rows' inputs in ``tmp``: rig.yaml, init.jsonl, video_<codec>.avi (the 4-view walk
+    of :data:`FRAMES_PROCESS` frames as a 640x480 quad). Returns {codec: video path}."""
+    from ..body import load_default_body
+    from ..posefile import PoseFrame, write_poses
+    from ..rig import Layout, Rig, write_rig
+    from ..video import VideoSink
+
+    cams4 = bench_cameras(4)
+    if views4 is None:
+        from ..render import Renderer
+
+        body = load_default_body()
+        Ts = motion(body, FRAMES_PROCESS)
+        rend4 = Renderer(body, cams4, backend="numba")
+        views4 = [textured_views(rend4, cams4, T) for T in Ts]
+    rig = Rig(30.0, Layout("quad", tuple(c.name for c in cams4)), tuple(cams4))
+    write_rig(rig, os.path.join(tmp, "rig.yaml"))
+    write_poses([PoseFrame.from_T(0, 0.0, "ok", body, Ts[0])], os.path.join(tmp, "init.jsonl"))
+    videos = {}
+    for codec in codecs:
+        video = os.path.join(tmp, f"video_{codec}.avi")
+        sink = VideoSink(rig, video, codec=codec)
+        for v in views4:
+            sink.write([np.repeat(x[:, :, None], 3, axis=2) for x in v])
+        sink.close()
+        videos[codec] = video
+    return videos
 
 
 def run(report) -> None:
-    from ..body import default_body_path, load_default_body
-    from ..evaluate import evaluate
-    from ..posefile import PoseFrame, PoseReader, write_poses
+    from ..body import load_default_body
     from ..render import Renderer
-    from ..rig import Layout, Rig, write_rig
-    from ..tracker import TrackOptions
-    from ..video import VideoSink
 
     body = load_default_body()
     cams4 = bench_cameras(4)
     Ts = motion(body, FRAMES_PROCESS)
     rend4 = Renderer(body, cams4, backend="numba")
     views4 = [textured_views(rend4, cams4, T) for T in Ts]
+
+    if os.environ.get(ENV_PARTS, "").strip() != "process":
+        _inprocess_tables(report, body, cams4, Ts, rend4, views4)
+    _process_tables(report, body, Ts, views4)
+
+
+def _inprocess_tables(report, body, cams4, Ts, rend4, views4) -> None:
+    from ..posefile import PoseFrame
+    from ..render import Renderer
+    from ..tracker import TrackOptions
 
     # --- builder ---------------------------------------------------------------------
     n_eq, t_nb, t_np, rel = bench_builder(body, cams4, Ts, rend4)
@@ -200,7 +288,6 @@ def run(report) -> None:
                ("1 iteration, 3 levels", TrackOptions(iterations=1)),
                ("defaults (3 it. x 3 levels)", TrackOptions())]
     rows = []
-    truth = [PoseFrame.from_T(i, 0.0, "ok", body, T) for i, T in enumerate(Ts)]
     for n in (1, 2, 4):
         cams = cams4[:n]
         rend = Renderer(body, cams, backend="numba")
@@ -218,30 +305,66 @@ def run(report) -> None:
            ["cameras", "settings", "frames/s (wall)", "frames/s (CPU time)", "render", "gradients", "build",
             "solve", "io", "grey+undistort (reader thread)", "sum"], rows)
 
+
+def _process_tables(report, body, Ts, views4) -> None:
+    from ..body import default_body_path
+    from ..evaluate import evaluate
+    from ..posefile import PoseFrame, PoseReader
+
+    truth = [PoseFrame.from_T(i, 0.0, "ok", body, T) for i, T in enumerate(Ts)]
     # --- whole process on a quad video ----------------------------------------------------
-    rows = []
+    baseline = os.environ.get(ENV_BASELINE) or None
+    trees = [("this tree", None)] + ([(f"baseline {_describe(baseline)}", baseline)] if baseline else [])
+    rows, split_rows = [], []
     with tempfile.TemporaryDirectory(prefix="mvtrack-bench-") as tmp:
-        rig = Rig(30.0, Layout("quad", tuple(c.name for c in cams4)), tuple(cams4))
-        write_rig(rig, os.path.join(tmp, "rig.yaml"))
-        write_poses([PoseFrame.from_T(0, 0.0, "ok", body, Ts[0])], os.path.join(tmp, "init.jsonl"))
+        videos = write_process_inputs(tmp, body=body, Ts=Ts, views4=views4)
         load = os.getloadavg()[0]
-        for codec in ("ffv1", "mjpg"):
-            video = os.path.join(tmp, f"video_{codec}.avi")
-            sink = VideoSink(rig, video, codec=codec)
-            for v in views4:
-                sink.write([np.repeat(x[:, :, None], 3, axis=2) for x in v])
-            sink.close()
+        for codec, video in videos.items():
             base = [os.path.join(tmp, "rig.yaml"), video, "--body", default_body_path(),
                     "--init", os.path.join(tmp, "init.jsonl")]
-            startup = min(_run_process(base + ["--frames", "1", "-o", os.path.join(tmp, "p.jsonl")])
-                          for _ in range(REPEATS))
-            for name, extra in (("1 iteration, 3 levels", ["--iterations", "1"]), ("defaults", [])):
-                out = os.path.join(tmp, "poses.jsonl")
-                wall, cpu = min(_run_process(base + extra + ["-o", out]) for _ in range(REPEATS))
-                s = evaluate(body, list(PoseReader(out)), truth).summary()
-                rows.append([codec, name, FRAMES_PROCESS, wall, FRAMES_PROCESS / wall, FRAMES_PROCESS / cpu,
-                             startup[0], s["joint_mean_mm"], s["marker_mean_mm"]])
+            # start-up: a run of the initial frame and one solved frame (best of REPEATS), trees interleaved
+            starts = {name: [] for name, _ in trees}
+            for _ in range(REPEATS):
+                for name, tree in trees:
+                    starts[name].append(_run_process(base + ["--frames", "2", "-o", os.path.join(tmp, "p.jsonl")],
+                                                     tree=tree))
+            startup = {}
+            for name, _ in trees:
+                wall, _, err = min(starts[name])
+                startup[name] = wall
+                sp = startup_split(err)
+                split_rows.append([codec, name, wall, sp.get("total", "")]
+                                  + [sp.get(key, "") for key, _ in STARTUP_PARTS])
+            for label, extra in (("1 iteration, 3 levels", ["--iterations", "1"]), ("defaults", []),
+                                 ("defaults, --no-refit", ["--no-refit"])):
+                res = {name: [] for name, _ in trees}
+                for _ in range(REPEATS):
+                    for name, tree in trees:
+                        out = os.path.join(tmp, f"poses_{len(res[name])}_{tree is None}.jsonl")
+                        wall, cpu, _ = _run_process(base + extra + ["-o", out], tree=tree)
+                        res[name].append((wall, cpu, out))
+                for name, _ in trees:
+                    wall, cpu, out = min(res[name])
+                    s = evaluate(body, list(PoseReader(out)), truth).summary()
+                    kf, rf, nref = keyframe_costs(out)
+                    rows.append([codec, label, name, FRAMES_PROCESS, wall, FRAMES_PROCESS / wall,
+                                 FRAMES_PROCESS / cpu, startup[name], kf, rf, nref, s["joint_mean_mm"],
+                                 s["marker_mean_mm"]])
     report(f"track: the whole `mvtrack track` process (start-up included), 4 views of {SIZE[0]}x{SIZE[1]} "
-           f"in a 640x480 quad video (load average {load:.1f} on {os.cpu_count()} CPUs)",
-           ["codec", "settings", "frames", "wall (s)", "frames/s (wall)", "frames/s (CPU time, all threads)",
-            "start-up (s)", "joint error mean (mm)", "distal marker error mean (mm)"], rows)
+           f"in a 640x480 quad video (load average {load:.1f} on {os.cpu_count()} CPUs; best of {REPEATS})",
+           ["codec", "settings", "code", "frames", "wall (s)", "frames/s (wall)", "frames/s (CPU time, all threads)",
+            "start-up (s, 2-frame run)", "key frames ms/frame (checks + re-fits)", "re-fits ms/frame", "re-fits",
+            "joint error mean (mm)", "distal marker error mean (mm)"], rows)
+    report("track: start-up of `mvtrack track` (a run of 2 frames, defaults: the initial pose and one solved "
+           "frame; the split from its `start-up` log line, the background model decoding in a thread meanwhile)",
+           ["codec", "code", "process wall (s)", "logged (s, from the import of mvtrack.cli)"] + [c for _, c in STARTUP_PARTS],
+           split_rows)
+
+
+def _describe(tree: str) -> str:
+    """A source tree's commit (short hash), else its path."""
+    try:
+        return subprocess.run(["git", "-C", tree, "rev-parse", "--short", "HEAD"], check=True,
+                              capture_output=True, text=True).stdout.strip() or tree
+    except (OSError, subprocess.CalledProcessError):
+        return tree

@@ -174,7 +174,7 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
     init_T = init.T_array(body, reader.source)
     if bg_job is not None:
         _warm_up(body, sub.cameras, init_T, opts.backend)
-    marks.append(("initial pose, cache warm-up", time.perf_counter()))
+    marks.append(("initial pose and cache warm-up", time.perf_counter()))
     backgrounds = bg_job.result() if bg_job is not None else None
     marks.append(("waiting for the background", time.perf_counter()))
     hole_reference = None
@@ -211,7 +211,7 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
         from tqdm import tqdm
 
         bar = tqdm(total=total, unit="frame", desc="track", leave=False, dynamic_ncols=True)
-    marks.append(("video, output", time.perf_counter()))
+    marks.append(("video and output", time.perf_counter()))
     t_first: list[float] = []
 
     def progress(n):
@@ -228,7 +228,7 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
             if bar is not None:
                 bar.close()
     if t_first:
-        marks.append(("tracker set-up, first frame", t_first[0]))
+        marks.append(("tracker set-up and first frame", t_first[0]))
     t_prev, parts = T0, []
     for name, t in marks:
         parts.append(f"{name} {t - t_prev:.2f}")
