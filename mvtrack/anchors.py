@@ -802,6 +802,9 @@ class Anchors:
         self.renderer = renderer
         self._sil_level = None
         self.bad_views: set = set()
+        #: per view (H, W) bool pixels whose background model tells nothing (see
+        #: :meth:`mvtrack.keyframes.KeyFrames.find_holes`), or None
+        self.holes: list | None = None
         self._register = True
         self.times = {"silhouette": 0.0, "template": 0.0}
         if silhouette_weight > 0 and foreground is None:
@@ -954,6 +957,8 @@ class Anchors:
             if vi >= len(ref) or ref[vi] is None or vi in self.bad_views:
                 continue
             keep = ref[vi].dilated
+            if self.holes is not None and self.holes[vi] is not None:
+                keep = keep | self.holes[vi]   # no information there: the flow decides
             H, W = keep.shape
             for lev, p in enumerate(per):
                 if p.n == 0:

@@ -110,13 +110,16 @@ HOLE_GROW_PX = 3
 #: ... and kept only when it covers at least this fraction of the model's pixels in the view (below,
 #: it is camouflage or noise of a good background) ...
 HOLE_MIN_FRAC = 0.05
-#: A view whose background fails the first-frame check (:data:`BACKGROUND_MIN_IOU`) is not rescued by
-#: its hole: a median that holds the subject at the first frame's place is wrong elsewhere too (where
-#: the subject stood in most samples). Measured: rescuing such views (a subject throwing in place,
-#: holes of 76-79 % of the model in two of four views) brought the pitch from 20.6 to 10.5 mm mean
-#: joint error but lost a 20-frame zoomed capture that is perfect without them
-#: (tests/test_reliability.py::test_a_part_no_camera_sees); the holes of valid views (8 % in the
-#: third view of the pitch) alone: 20.6 -> 17.7 mm.
+#: A view whose background model fails the first-frame check (:data:`BACKGROUND_MIN_IOU`) takes the first
+#: frame outside the subject as its background (a static background is exact there; the noise level is
+#: estimated per image, as for a single background image), its hole the model there grown by this (px
+#: at 240 rows). Measured without a background clip (harness recordings, 60 fps, mean joint / distal
+#: marker error, mm; the old rule dropped such views): punch 127 / 318 -> 14 / 54, kick 79 / 235 ->
+#: 7.2 / 8.7, spin kick (120 fps) 28 / 144 -> 17 / 133; the walk and the cartwheel (whose medians are
+#: good) unchanged; the 30 fps pitch 17.7 / 29 -> 15.7 / 104 (its forearm flips in the whip either way).
+#: The per-pixel noise of the median, inflated where the subject passed, measured worse (punch 42 mm).
+FIRST_FRAME_BACKGROUND = True
+FIRST_FRAME_HOLE_PX = 4
 
 
 class KeyFrames:
@@ -239,41 +242,73 @@ class KeyFrames:
             out = max(out, float(np.arccos(np.clip(c, -1.0, 1.0))))
         return out
 
-    def find_holes(self, data0, T0: np.ndarray) -> None:
-        """Find the background holes (:data:`HOLE_GROW_PX`) from the first frame of the run.
+    def find_holes(self, views0, T0: np.ndarray) -> None:
+        """Check the background models against the run's first frame; find their holes.
+
+        A view whose background model does not explain the first frame (IoU of the foreground
+        with the model at the given pose below :data:`BACKGROUND_MIN_IOU`: a temporal median of a
+        subject that stayed in place) gets the first frame itself as its background, the subject's
+        place there (grown by :data:`FIRST_FRAME_HOLE_PX`) a hole: a static background is exact
+        everywhere else in that frame. In the other views, the pixels the model covers where the
+        foreground says background (more than :data:`HOLE_MIN_FRAC` of the model's) are holes.
+        Holes tell nothing: the overlaps and re-fits ignore them (the mask takes the model's own
+        silhouette there) and the flow gate keeps the points on them.
 
         Args:
-            data0: per view :class:`~mvtrack.anchors.SilhouetteFrame` of the run's first frame
-                (:meth:`Tracker.prepare_frame`); the same frame whether the run is fresh or resumed.
+            views0: per camera (H, W, 3) BGR views of the run's first frame as recorded (the same
+                frame whether the run is fresh or resumed).
             T0: (P, 4, 4) ``T_world_part`` of the initial pose given for that frame.
         """
         import cv2
 
-        if data0 is None:
+        from .anchors import ForegroundModel
+        from .silhouette import Background
+
+        tr, anchors = self.tracker, self.tracker.anchors
+        if anchors is None or anchors.foreground is None:
             return
-        renders = self.tracker.renderer.render_all(np.asarray(T0, float))
+        und = [u(v) for v, u in zip(views0, tr.undistort)]
+        und = [v if v.ndim == 3 else np.repeat(v[:, :, None], 3, axis=2) for v in und]
+        data0 = anchors.prepare(und)
+        renders = tr.renderer.render_all(np.asarray(T0, float))
         holes = []
         for vi, ((labels, _), d) in enumerate(zip(renders, data0)):
             model = labels > 0
             n_model = np.count_nonzero(model)
             hole = model & ~d.mask
+            union = np.count_nonzero(model | d.mask)
+            scale = labels.shape[0] / 240
+            if FIRST_FRAME_BACKGROUND and n_model and union and \
+                    np.count_nonzero(model & d.mask) / union < BACKGROUND_MIN_IOU:
+                fg = anchors.foreground[vi]
+                anchors.foreground[vi] = ForegroundModel(Background(np.ascontiguousarray(und[vi], np.float32)),
+                                                         fg.options)   # its noise: from each image
+                r = max(1, int(round(FIRST_FRAME_HOLE_PX * scale)))
+                k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+                holes.append(cv2.dilate(model.astype(np.uint8), k).astype(bool))
+                log.info("track: %s: the background model does not explain the first frame (a subject that "
+                         "stayed in place?): its background is the first frame outside the subject",
+                         tr.cameras[vi].name)
+                continue
             if n_model == 0 or np.count_nonzero(hole) < HOLE_MIN_FRAC * n_model:
                 holes.append(None)
                 continue
-            r = max(1, int(round(HOLE_GROW_PX * labels.shape[0] / 240)))
+            r = max(1, int(round(HOLE_GROW_PX * scale)))
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
             hole = cv2.dilate(hole.astype(np.uint8), k).astype(bool) & ~(d.mask & ~model)
             holes.append(hole)
             log.info("track: %s: the background model holds the subject on %.0f%% of its pixels at the "
-                     "first frame; those pixels are ignored by the silhouette checks", self.tracker.cameras[vi].name,
+                     "first frame; those pixels are ignored by the silhouette checks", tr.cameras[vi].name,
                      100.0 * np.count_nonzero(model & ~d.mask) / n_model)
         self.holes = holes if any(h is not None for h in holes) else None
+        anchors.holes = self.holes
 
     def _drop_holes(self, views) -> None:
         if self.holes is not None:
             self.holes = [None if vi in views else h for vi, h in enumerate(self.holes)]
             if all(h is None for h in self.holes):
                 self.holes = None
+            self.tracker.anchors.holes = self.holes
 
     def _filled(self, masks, renders) -> list:
         """The masks with their holes taking the model's silhouette of ``renders`` (no information there)."""
@@ -298,10 +333,11 @@ class KeyFrames:
         ref = anchors.ref_frame
         renders = self.tracker.renderer.render_all(self.tracker.math.fk(pose_ref))
         bad = set()
-        for vi, ((labels, _), d) in enumerate(zip(renders, ref or [])):
+        masks = self._filled([d.mask for d in ref], renders) if ref is not None else []
+        for vi, ((labels, _), m) in enumerate(zip(renders, masks)):
             a = labels > 0
-            union = np.count_nonzero(a | d.mask)
-            if union == 0 or np.count_nonzero(a & d.mask) / union < BACKGROUND_MIN_IOU:
+            union = np.count_nonzero(a | m)
+            if union == 0 or np.count_nonzero(a & m) / union < BACKGROUND_MIN_IOU:
                 bad.add(vi)
         if ref is None:
             bad = set(range(len(renders)))

@@ -833,7 +833,7 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
         tracker.keyframes = KeyFrames(tracker, fps, refit=options.refit)
         if hole_reference is not None:
             views0, T0 = hole_reference
-            tracker.keyframes.find_holes(tracker.prepare_frame(views0)[1], T0)
+            tracker.keyframes.find_holes(views0, T0)
         if resume is not None:
             tracker.keyframes.restore(resume.recent)
     summary = TrackSummary(backend=getattr(tracker.renderer, "backend", ""))

@@ -1,9 +1,10 @@
-"""Background holes of the key-frame checks (mvtrack.keyframes.KeyFrames.find_holes).
+"""Background holes and first-frame backgrounds of the key-frame checks
+(mvtrack.keyframes.KeyFrames.find_holes).
 
 A temporal-median background of a subject that never leaves its place holds the
-subject itself: those pixels say 'background' while the model covers them. The
-checks ignore them instead of pulling the model off them; a view whose background
-fails the first-frame check is still dropped (its median is wrong elsewhere too).
+subject itself: those pixels say 'background' while the model covers them. Such a
+view gets the first frame outside the subject as its background (a static
+background is exact there) and the subject's place as a hole the checks ignore.
 """
 
 from __future__ import annotations
@@ -12,72 +13,118 @@ import numpy as np
 from conftest import ring_cameras
 
 from mvtrack.keyframes import HOLE_MIN_FRAC, KeyFrames
-from mvtrack.kinematics import forward_kinematics, pose_from_world, rest_pose
+from mvtrack.kinematics import Pose, forward_kinematics, rest_pose
 from mvtrack.silhouette import Background
 from mvtrack.tracker import Tracker, TrackOptions
 
+SIZE = (160, 120)
 
-def _scene(body, rng, subject_in_background: bool):
-    cams = ring_cameras(size=(160, 120), f=150.0)
-    tr0 = Tracker(body, cams, TrackOptions(refit=False))
-    pose = rest_pose(body)
-    T = forward_kinematics(body, pose)
-    renders = tr0.renderer.render_all(T)
-    room = [rng.integers(0, 255, (120, 160, 3)).astype(np.uint8) for _ in cams]
+
+def _paint(renders, room):
+    """Views of the subject (a colour per part) in front of the room."""
     views = []
     for (labels, _), bg in zip(renders, room):
         v = bg.copy()
-        v[labels > 0] = (30 + 15 * labels[labels > 0, None]).astype(np.uint8)  # the subject's colours
+        v[labels > 0] = (30 + 15 * labels[labels > 0, None]).astype(np.uint8)
         views.append(v)
+    return views
+
+
+def _raised_arm(body, pose, deg=100.0):
+    R = pose.R_local.copy()
+    j = list(body.names).index("upper_arm_r")
+    a = np.deg2rad(deg)
+    R[j] = R[j] @ np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    return Pose(R, pose.t_root.copy())
+
+
+def _scene(body, rng, subject_in_background: bool):
+    cams = ring_cameras(size=SIZE, f=150.0)
+    pose = rest_pose(body)
+    T = forward_kinematics(body, pose)
+    renders = Tracker(body, cams, TrackOptions(refit=False)).renderer.render_all(T)
+    room = [rng.integers(0, 255, (SIZE[1], SIZE[0], 3)).astype(np.uint8) for _ in cams]
+    views = _paint(renders, room)
     bgs = [Background((v if subject_in_background else r).astype(np.float32), np.full(r.shape[:2], 2, np.float32))
            for v, r in zip(views, room)]
     tr = Tracker(body, cams, TrackOptions(), backgrounds=bgs)
     kf = KeyFrames(tr, 30.0)
-    data = tr.prepare_frame(views)[1]
-    return tr, kf, T, pose, views, data, renders
+    return tr, kf, T, pose, views, room, renders
 
 
-def test_holes_cover_a_subject_held_by_the_background(body, rng):
-    tr, kf, T, pose, views, data, renders = _scene(body, rng, subject_in_background=True)
-    masks = [d.mask for d in data]
-    # the mask says background on the whole subject: without holes the overlap is nothing
-    assert all(np.count_nonzero(m & (lab > 0)) < 0.05 * np.count_nonzero(lab > 0) for m, (lab, _) in zip(masks, renders))
-    kf.find_holes(data, T)
-    assert kf.holes is not None and len(kf.holes) == len(views)
+def test_a_background_holding_the_subject_becomes_the_first_frame(body, rng):
+    tr, kf, T, pose, views, room, renders = _scene(body, rng, subject_in_background=True)
+    before = [d.mask for d in tr.anchors.prepare(views)]
+    # the mask says background on the whole subject
+    assert all(np.count_nonzero(m & (lab > 0)) < 0.05 * np.count_nonzero(lab > 0) for m, (lab, _) in zip(before, renders))
+    old = list(tr.anchors.foreground)
+    kf.find_holes(views, T)
+    assert all(a is not b for a, b in zip(old, tr.anchors.foreground))   # every view replaced
+    assert kf.holes is not None and tr.anchors.holes is kf.holes
     for h, (labels, _) in zip(kf.holes, renders):
         model = labels > 0
-        assert np.count_nonzero(h & model) == np.count_nonzero(model)   # the whole subject is a hole
-    iou = kf.ious(pose, masks)
-    assert np.all(iou > 0.99), iou   # ignored, not counted as a miss
-    # outside the holes the masks are untouched
-    for m, f, h in zip(masks, kf._filled(masks, renders), kf.holes):
-        assert np.array_equal(m[~h], f[~h])
-    # but the first-frame check still rejects such a background: a hole does not rescue a view
+        assert np.count_nonzero(h & model) == np.count_nonzero(model)   # the subject's place is a hole
+        assert np.count_nonzero(h) < 2.5 * np.count_nonzero(model)     # ... grown by a few pixels only
+    data = tr.anchors.prepare(views)
+    masks = [d.mask for d in data]
+    assert np.all(kf.ious(pose, masks) > 0.99)
+    # the first-frame check now keeps every view
     tr.anchors.frames[0] = data
     kf._validate(pose)
-    assert kf.bad_views == set(range(len(views))) and kf.holes is None
+    assert kf.bad_views == set() and kf.holes is not None
+    # outside the holes the masks are untouched by the filling
+    for m, f, h in zip(masks, kf._filled(masks, renders), kf.holes):
+        assert np.array_equal(m[~h], f[~h])
+
+
+def test_the_first_frame_background_sees_a_limb_leave_the_subjects_place(body, rng):
+    """After the replacement a raised arm outside the first frame's place is foreground: the pose
+    with the arm raised fits the next frame better than the rest pose."""
+    tr, kf, T, pose, views, room, renders = _scene(body, rng, subject_in_background=True)
+    kf.find_holes(views, T)
+    moved = _raised_arm(body, pose)
+    views1 = _paint(tr.renderer.render_all(forward_kinematics(body, moved)), room)
+    masks1 = [d.mask for d in tr.anchors.prepare(views1)]
+    iou_moved, iou_rest = np.nanmean(kf.ious(moved, masks1)), np.nanmean(kf.ious(pose, masks1))
+    assert iou_moved > 0.95 and iou_moved > iou_rest + 0.02, (iou_moved, iou_rest)
 
 
 def test_no_holes_with_a_clean_background(body, rng):
-    tr, kf, T, pose, views, data, renders = _scene(body, rng, subject_in_background=False)
-    kf.find_holes(data, T)
+    tr, kf, T, pose, views, room, renders = _scene(body, rng, subject_in_background=False)
+    old = list(tr.anchors.foreground)
+    kf.find_holes(views, T)
     assert kf.holes is None   # below HOLE_MIN_FRAC everywhere
-    iou = kf.ious(pose, [d.mask for d in data])
+    assert all(a is b for a, b in zip(old, tr.anchors.foreground))
+    iou = kf.ious(pose, [d.mask for d in tr.anchors.prepare(views)])
     assert np.all(iou > 0.9), iou   # (the mask cleaning at 160x120 costs a few percent)
     assert 0 < HOLE_MIN_FRAC < 0.5
 
 
-def test_a_moved_limb_outside_the_hole_still_counts(body, rng):
-    """The hole is the subject's place at the first frame: a pose whose arm leaves it is compared
-    with the mask there (a miss), so the checks still see a limb that went astray."""
-    tr, kf, T, pose, views, data, renders = _scene(body, rng, subject_in_background=True)
-    kf.find_holes(data, T)
-    names = list(body.names)
-    R = pose.R_local.copy()
-    j = names.index("upper_arm_r")
-    a = np.deg2rad(100)
-    R[j] = R[j] @ np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
-    moved = type(pose)(R, pose.t_root.copy())
-    masks = [d.mask for d in data]
-    assert np.nanmean(kf.ious(moved, masks)) < np.nanmean(kf.ious(pose, masks)) - 0.02
-    assert pose_from_world(body, T).t_root.shape == (3,)
+def test_a_partial_hole_in_a_valid_view(body, rng):
+    """A median that holds a part of the subject (here the legs) in a view whose background
+    otherwise explains the first frame: that part is a hole, the view keeps its median."""
+    cams = ring_cameras(size=SIZE, f=150.0)
+    pose = rest_pose(body)
+    T = forward_kinematics(body, pose)
+    renders = Tracker(body, cams, TrackOptions(refit=False)).renderer.render_all(T)
+    room = [rng.integers(0, 255, (SIZE[1], SIZE[0], 3)).astype(np.uint8) for _ in cams]
+    views = _paint(renders, room)
+    legs = [np.isin(lab, [j + 1 for j, n in enumerate(body.names) if n.startswith("shin")]) for lab, _ in renders]
+    bgs = []
+    for v, r, leg in zip(views, room, legs):
+        m = r.astype(np.float32)
+        m[leg] = v[leg]
+        bgs.append(Background(m, np.full(r.shape[:2], 2, np.float32)))
+    tr = Tracker(body, cams, TrackOptions(), backgrounds=bgs)
+    kf = KeyFrames(tr, 30.0)
+    old = list(tr.anchors.foreground)
+    kf.find_holes(views, T)
+    assert all(a is b for a, b in zip(old, tr.anchors.foreground))
+    assert kf.holes is not None
+    checked = 0
+    for h, leg, (lab, _) in zip(kf.holes, legs, renders):
+        if np.count_nonzero(leg) >= HOLE_MIN_FRAC * np.count_nonzero(lab > 0):
+            checked += 1
+            assert h is not None and np.count_nonzero(h & leg) >= 0.9 * np.count_nonzero(leg)
+            assert np.count_nonzero(h & (lab > 0) & ~leg) < 0.3 * np.count_nonzero((lab > 0) & ~leg)
+    assert checked >= 2

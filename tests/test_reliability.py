@@ -564,7 +564,8 @@ def test_garbage_frames_lose_the_track_until_the_end(tmp_path):
     assert all(s == "ok" for _, s, _ in rows[:8])
     assert rows[8][1] in ("lost", "diverged") and {"residual_high", "pose_jump"} & set(rows[8][2])
     assert all(s != "ok" for _, s, _ in rows[8:])
-    assert all("after_loss" in fl for _, s, fl in rows[11:] if s == "lost")
+    # each says why: a loss carried on, or a re-fit that did not bring the silhouettes back
+    assert all({"after_loss", "refit_failed"} & set(fl) for _, s, fl in rows[11:] if s == "lost")
 
 
 def test_pose_jump(body):

@@ -189,14 +189,27 @@ def test_resume_keeps_the_loss_state(tmp_path):
 
     cap = synth_capture(tmp_path / "noisy", 24, edit=noise, truth=False)
     runner = CliRunner()
+    # without re-fits the loss is carried by the last status alone (after_loss) ...
     whole, part = tmp_path / "whole.jsonl", tmp_path / "part.jsonl"
-    assert runner.invoke(main, ["-q", *track_args(cap, whole)]).exit_code == 0
+    assert runner.invoke(main, ["-q", *track_args(cap, whole, "--no-refit")]).exit_code == 0
     rows = lines_of(whole)
     assert all(r["status"] == "ok" for r in rows[:10])
     assert all(r["status"] != "ok" for r in rows[10:])
     assert all("after_loss" in r.get("flags", []) for r in rows[10:] if r["status"] == "lost"
                and not {"residual_high", "few_equations"} & set(r.get("flags", [])))
     assert sum("after_loss" in r.get("flags", []) for r in rows) >= 5
+    part.write_text("".join(open(whole, encoding="utf-8").read().splitlines(keepends=True)[:15]))
+    assert load_state(part, _body(), 0).lost
+    assert runner.invoke(main, ["-q", *track_args(cap, part, "--resume", "--no-refit")]).exit_code == 0
+    assert lines_of(part) == rows
+    # ... with them (the default) also by the re-fit policy's records: still never ok, and the same
+    whole, part = tmp_path / "whole_refit.jsonl", tmp_path / "part_refit.jsonl"
+    assert runner.invoke(main, ["-q", *track_args(cap, whole)]).exit_code == 0
+    rows = lines_of(whole)
+    assert all(r["status"] == "ok" for r in rows[:10])
+    assert all(r["status"] != "ok" for r in rows[10:])
+    assert all({"after_loss", "refit_failed", "residual_high", "few_equations"} & set(r.get("flags", []))
+               for r in rows[10:])
     part.write_text("".join(open(whole, encoding="utf-8").read().splitlines(keepends=True)[:15]))
     assert load_state(part, _body(), 0).lost
     assert runner.invoke(main, ["-q", *track_args(cap, part, "--resume")]).exit_code == 0
