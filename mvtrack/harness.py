@@ -90,7 +90,19 @@ def configurations(defaults=None) -> dict:
         "+template": replace(off, template=True),
         "+refit": replace(off, refit=True),
         "defaults": d,
+        NO_CLIP: d,
     }
+
+
+#: The defaults without the clip of the empty scene: the background is the temporal median of the
+#: video itself (checked against the first frame, see :meth:`mvtrack.keyframes.KeyFrames.find_holes`),
+#: as ``mvtrack track`` does without ``--background``.
+NO_CLIP = "no clip (median bg)"
+
+
+def background_of(config: str) -> str:
+    """The background model a configuration is tracked with (:func:`backgrounds`)."""
+    return "median" if config == NO_CLIP else "clip"
 
 
 # ---------------------------------------------------------------------------
@@ -239,7 +251,9 @@ def run(rec: Recording, options, name: str = "", background: str = "clip", frame
     vid = rec.frames if frames is None else rec.frames[:frames]
     bgs = backgrounds(rec, background) if (options.silhouette or options.refit) else None
     sink = _ListSink()
-    summ = track(rec.rig, rec.body, vid, rec.init_T, options, sink, backgrounds=bgs, first_frame=rec.first_frame)
+    # as mvtrack track: the background models are checked against the first frame and its given pose
+    summ = track(rec.rig, rec.body, vid, rec.init_T, options, sink, backgrounds=bgs, first_frame=rec.first_frame,
+                 hole_reference=(vid[0], rec.init_T) if bgs is not None and len(vid) else None)
     ev = evaluate(rec.body, sink.frames, rec.truth[: len(vid)])
     return Run(name, np.array([f.frame for f in ev.frames]), np.array([f.joint_mean_mm for f in ev.frames]),
                np.array([f.joint_max_mm for f in ev.frames]), [f.status for f in ev.frames], summ.seconds,
@@ -298,6 +312,22 @@ def _save_curves(panels, path: str) -> None:
     np.savez_compressed(path, **data)
 
 
+def merge_panels(*panel_lists):
+    """Panels of several runs of the harness joined by recording (same label), runs in order, a
+    configuration of a later list replacing the same one of an earlier list."""
+    out: dict = {}
+    for panels in panel_lists:
+        for label, runs in panels:
+            have = out.setdefault(label, [])
+            for r in runs:
+                names = [x.name for x in have]
+                if r.name in names:
+                    have[names.index(r.name)] = r
+                else:
+                    have.append(r)
+    return list(out.items())
+
+
 def _load_curves(path: str):
     z = np.load(path)
     panels = []
@@ -341,12 +371,20 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=None, help="track at most this many frames of each")
     ap.add_argument("--json", default=None, help="also write the summaries as JSON here")
     ap.add_argument("--curves", default=None, help="also write the per-frame errors (.npz) here")
-    ap.add_argument("--replot", default=None, help="only re-plot the curves of an earlier --curves file")
+    ap.add_argument("--replot", default=None, help="only re-plot the curves of earlier --curves files (comma-"
+                    "separated: joined by recording, a later file's configuration replacing an earlier one's); "
+                    "with --json, their table too")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     if args.replot:
-        panels = _load_curves(args.replot)
+        panels = merge_panels(*(_load_curves(p) for p in args.replot.split(",")))
         plot(panels, args.out, PLOT_TITLE)
+        rows = [(label.split(":")[0], r.name, r.summary(500 if len(r.frames) >= 1500 else None))
+                for label, runs in panels for r in runs]
+        print(format_table(rows))
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump([{"recording": a, "configuration": b, **c} for a, b, c in rows], f, indent=1)
         return 0
     chosen = []
     for tok in args.scenarios.split(","):
@@ -366,7 +404,7 @@ def main(argv=None) -> int:
         rec = load_recording(folder, args.frames)
         runs = []
         for name, opt in cfgs.items():
-            r = run(rec, opt, name)
+            r = run(rec, opt, name, background=background_of(name))
             s = r.summary(500 if len(r.frames) >= 1500 else None)
             log.info("%s / %s: %s", sc.name, name, s)
             runs.append(r)

@@ -99,3 +99,29 @@ def test_harness_plot_and_table(tmp_path):
     assert s["frames_to_loss"] == 24 and s["frames_over_100mm"] == 26 and s["mean_last10_mm"] > 150
     table = H.format_table([("rec", r.name, r.summary()) for r in runs])
     assert table.count("\n") == 3 and "frames_to_loss" in table
+
+
+def test_harness_curves_merge_by_recording(tmp_path):
+    """--replot a,b: the panels of two runs joined by recording; b's configuration replaces a's."""
+    def runs(names, level):
+        return [H.Run(n, np.arange(20), np.full(20, level + k), np.full(20, 2.0 * (level + k)), ["ok"] * 20, 1.0, 30.0,
+                      {}) for k, n in enumerate(names)]
+
+    a = [("punch60: x", runs(["paper", "defaults"], 10.0)), ("kick60: y", runs(["paper"], 20.0))]
+    b = [("punch60: x", runs(["defaults", H.NO_CLIP], 40.0))]
+    merged = H.merge_panels(a, b)
+    assert [lab for lab, _ in merged] == ["punch60: x", "kick60: y"]
+    got = {r.name: float(r.joint_mean_mm[0]) for r in merged[0][1]}
+    assert got == {"paper": 10.0, "defaults": 40.0, H.NO_CLIP: 41.0}
+    pa, pb = tmp_path / "a.npz", tmp_path / "b.npz"
+    H._save_curves(a, str(pa))
+    H._save_curves(b, str(pb))
+    out, js = tmp_path / "m.png", tmp_path / "m.json"
+    assert H.main(["--replot", f"{pa},{pb}", "--out", str(out), "--json", str(js)]) == 0
+    import json
+
+    rows = json.loads(js.read_text())
+    assert [(r["recording"], r["configuration"], r["mean_mm"]) for r in rows] == [
+        ("punch60", "paper", 10.0), ("punch60", "defaults", 40.0), ("punch60", H.NO_CLIP, 41.0),
+        ("kick60", "paper", 20.0)]
+    assert H.background_of(H.NO_CLIP) == "median" and H.background_of("defaults") == "clip"
