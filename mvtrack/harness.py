@@ -287,7 +287,7 @@ def plot(panels: list[tuple[str, list[Run]]], path: str, title: str = "") -> Non
     axes[-1, 0].set_xlabel("frame")
     if title:
         fig.suptitle(title, fontsize=11)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / fig.get_figheight()) if title else None)  # room for the title
     tmp = path + ".tmp.png"
     fig.savefig(tmp, dpi=110)
     plt.close(fig)
