@@ -30,8 +30,10 @@ class _Job:
     """``fn(*args)`` in a thread; :meth:`result` waits and returns it (or raises its error).
 
     The start-up overlaps the background model's video decoding (OpenCV releases the GIL)
-    with loading the body and the first loads of the numba caches: measured on the bench
-    walk (FFV1), start-up 4.7 -> 3.4 s.
+    with the imports of the body's meshes (trimesh), loading the body and the first loads of
+    the numba caches (about 1.5 s of the 3.7 s start-up logged on the bench walk's FFV1 video;
+    the background alone, 15 samples that OpenCV seeks to by decoding 16 frames each, takes
+    about 3 s there).
     """
 
     def __init__(self, fn, *args):
