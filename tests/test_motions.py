@@ -336,3 +336,16 @@ def test_cartwheel_cut_short_keeps_the_same_path(body):
     np.testing.assert_allclose(np.stack([p.t_root for p in part]), np.stack([p.t_root for p in full[:40]]),
                                atol=1e-9)
     assert M.MOTIONS["cartwheel"].fps == 60.0
+
+
+def test_simulate_help_lists_every_builtin_motion():
+    from click.testing import CliRunner
+
+    from mvtrack.cli import main
+    from mvtrack.motions import MOTIONS
+
+    out = CliRunner().invoke(main, ["simulate", "--help"]).output
+    text = " ".join(out.split())
+    for name in MOTIONS:
+        if name != "spin_kick":   # an alias of spin
+            assert f" {name} " in text, name

@@ -48,7 +48,7 @@ def _human(n: int) -> str:
 @click.option("-o", "--output", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output folder (created; files in it are replaced).")
 @click.option("--motion", default="pitch", show_default=True,
-              help="pitch | walk | arm_lift | punch | kick | spin | long | a .bvh file; "
+              help="pitch | walk | arm_lift | punch | kick | spin | cartwheel | long | a .bvh file; "
                    "join clips with + (e.g. walk+punch+kick).")
 @click.option("--bvh-map", type=click.Path(dir_okay=False, exists=True),
               help="YAML mapping BVH joint names to body parts (default: CMU/Mixamo/common names).")
