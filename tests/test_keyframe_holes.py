@@ -38,13 +38,18 @@ def _raised_arm(body, pose, deg=100.0):
     return Pose(R, pose.t_root.copy())
 
 
-def _scene(body, rng, subject_in_background: bool):
+def _base(body, rng):
+    """4 ring cameras, the rest pose, its renders, random rooms and the painted views."""
     cams = ring_cameras(size=SIZE, f=150.0)
     pose = rest_pose(body)
     T = forward_kinematics(body, pose)
     renders = Tracker(body, cams, TrackOptions(refit=False)).renderer.render_all(T)
     room = [rng.integers(0, 255, (SIZE[1], SIZE[0], 3)).astype(np.uint8) for _ in cams]
-    views = _paint(renders, room)
+    return cams, pose, T, renders, room, _paint(renders, room)
+
+
+def _scene(body, rng, subject_in_background: bool):
+    cams, pose, T, renders, room, views = _base(body, rng)
     bgs = [Background((v if subject_in_background else r).astype(np.float32), np.full(r.shape[:2], 2, np.float32))
            for v, r in zip(views, room)]
     tr = Tracker(body, cams, TrackOptions(), backgrounds=bgs)
@@ -103,12 +108,7 @@ def test_no_holes_with_a_clean_background(body, rng):
 def test_a_partial_hole_in_a_valid_view(body, rng):
     """A median that holds a part of the subject (here the legs) in a view whose background
     otherwise explains the first frame: that part is a hole, the view keeps its median."""
-    cams = ring_cameras(size=SIZE, f=150.0)
-    pose = rest_pose(body)
-    T = forward_kinematics(body, pose)
-    renders = Tracker(body, cams, TrackOptions(refit=False)).renderer.render_all(T)
-    room = [rng.integers(0, 255, (SIZE[1], SIZE[0], 3)).astype(np.uint8) for _ in cams]
-    views = _paint(renders, room)
+    cams, pose, T, renders, room, views = _base(body, rng)
     legs = [np.isin(lab, [j + 1 for j, n in enumerate(body.names) if n.startswith("shin")]) for lab, _ in renders]
     bgs = []
     for v, r, leg in zip(views, room, legs):

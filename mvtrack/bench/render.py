@@ -158,39 +158,38 @@ def _measure_subprocess(backend: str, color: bool = False) -> list[dict] | str:
 def run(report) -> None:
     from ..body import load_default_body
 
-    rows = []
     n_tri = load_default_body().n_triangles
     measured = {"numba": measure("numba")}
     for b in GL_BACKENDS:
         measured[b] = _measure_subprocess(b)
-    for name, res in measured.items():
-        label = name if name == "numba" else f"pyrender-{name}"
-        if isinstance(res, str):
-            rows.append([label, "-", "-", "-", "-", f"unavailable: {res}"])
-            continue
-        for r in res:
-            rows.append([label, r["device"], f"{r['size'][0]}x{r['size'][1]}", r["view_ms"], r["frame_ms"],
-                         f"{r['startup_s']:.2f}"])
+    rows = _table_rows(measured, "numba")
     report(f"Region + depth rendering (default body, {n_tri} triangles, {N_CAMERAS} views, "
            f"{os.cpu_count()} CPUs)", ["backend", "device", "size", "ms / view", f"ms / {N_CAMERAS}-view frame",
                                       "start-up s (incl. JIT/shaders)"], rows)
     run_color(report)
 
 
-def run_color(report) -> None:
-    """The colour table: numpy path here, pyrender per GL platform in subprocesses."""
+def _table_rows(measured: dict, local: str) -> list:
+    """Table rows of ``{name: [measurement] | 'why unavailable'}``; names other than ``local`` are GL
+    platforms, labelled ``pyrender-<platform>``."""
     rows = []
-    measured = {"numpy": measure_color("numpy")}
-    for b in GL_BACKENDS:
-        measured[b] = _measure_subprocess(b, color=True)
     for name, res in measured.items():
-        label = name if name == "numpy" else f"pyrender-{name}"
+        label = name if name == local else f"pyrender-{name}"
         if isinstance(res, str):
             rows.append([label, "-", "-", "-", "-", f"unavailable: {res}"])
             continue
         for r in res:
             rows.append([label, r["device"], f"{r['size'][0]}x{r['size'][1]}", r["view_ms"], r["frame_ms"],
                          f"{r['startup_s']:.2f}"])
+    return rows
+
+
+def run_color(report) -> None:
+    """The colour table: numpy path here, pyrender per GL platform in subprocesses."""
+    measured = {"numpy": measure_color("numpy")}
+    for b in GL_BACKENDS:
+        measured[b] = _measure_subprocess(b, color=True)
+    rows = _table_rows(measured, "numpy")
     report(f"Colour views of the simulator (textured default body in the room, lambert, {N_CAMERAS} views, "
            f"{os.cpu_count()} CPUs)", ["renderer", "device", "size", "ms / view", f"ms / {N_CAMERAS}-view frame",
                                       "start-up s (incl. texture bake, room)"], rows)
