@@ -102,23 +102,23 @@ REFIT_MIN_GAP = 4
 #: After this many failed re-fits in a row, re-fits are tried only every REFIT_BACKOFF frames.
 REFIT_MAX_FAILS = 3
 REFIT_BACKOFF = 15
-#: Background holes: pixels where, at the trusted initial pose, the model covers the subject but the
-#: background model says background (a temporal median of a subject that stayed in place holds the
-#: subject there). Such a pixel tells nothing: the overlaps and re-fits ignore it (the mask takes the
-#: model's own silhouette there). The hole is the region grown by this (px at a 240-row view) ...
-HOLE_GROW_PX = 3
-#: ... and kept only when it covers at least this fraction of the model's pixels in the view (below,
-#: it is camouflage or noise of a good background) ...
-HOLE_MIN_FRAC = 0.05
-#: A view whose background model fails the first-frame check (:data:`BACKGROUND_MIN_IOU`) takes the first
-#: frame outside the subject as its background (a static background is exact there; the noise level is
-#: estimated per image, as for a single background image), its hole the model there grown by this (px
-#: at 240 rows). Measured without a background clip (harness recordings, 60 fps, mean joint / distal
-#: marker error, mm; the old rule dropped such views): punch 127 / 318 -> 14 / 54, kick 79 / 235 ->
-#: 7.2 / 8.7, spin kick (120 fps) 28 / 144 -> 17 / 133; the walk and the cartwheel (whose medians are
-#: good) unchanged; the 30 fps pitch 17.7 / 29 -> 15.7 / 104 (its forearm flips in the whip either way).
-#: The per-pixel noise of the median, inflated where the subject passed, measured worse (punch 42 mm).
+#: First-frame backgrounds: a view whose background model says 'background' on most of the subject at the
+#: run's first frame (less than this fraction of the model's pixels at the given pose are foreground: a
+#: temporal median of a subject that stayed in place holds the subject) takes the first frame outside the
+#: subject as its background (a static background is exact there; the noise level is estimated per
+#: image, as for a single background image), and the subject's place there, the model grown by
+#: :data:`FIRST_FRAME_HOLE_PX` (px at 240 rows), becomes a *hole*: the overlaps and re-fits take the
+#: model's own silhouette there and the flow gate keeps its points. The test is on the foreground's
+#: coverage of the model, not on their IoU: an initial pose a few centimetres off (fit-init's) covers
+#: the subject less well but its foreground is there. Measured without a background clip (harness
+#: recordings, mean joint / distal marker error, mm; before, such views lost their silhouettes): punch
+#: 60 fps 127 / 318 -> 14 / 54, kick 60 fps 79 / 235 -> 7.2 / 8.7, spin kick 120 fps 28 / 144 -> 17 / 133;
+#: the walk and the cartwheel (whose medians are good) unchanged. The per-pixel noise of the median,
+#: inflated where the subject passed, measured worse (punch 42 mm). Holes of the model pixels a
+#: background calls background in views that pass (any such pixel, not only most of them) froze an
+#: initial pose 4 cm off in place (tests/test_drift.py) and are not made.
 FIRST_FRAME_BACKGROUND = True
+FIRST_FRAME_MAX_COVERAGE = 0.5
 FIRST_FRAME_HOLE_PX = 4
 
 
@@ -243,16 +243,9 @@ class KeyFrames:
         return out
 
     def find_holes(self, views0, T0: np.ndarray) -> None:
-        """Check the background models against the run's first frame; find their holes.
-
-        A view whose background model does not explain the first frame (IoU of the foreground
-        with the model at the given pose below :data:`BACKGROUND_MIN_IOU`: a temporal median of a
-        subject that stayed in place) gets the first frame itself as its background, the subject's
-        place there (grown by :data:`FIRST_FRAME_HOLE_PX`) a hole: a static background is exact
-        everywhere else in that frame. In the other views, the pixels the model covers where the
-        foreground says background (more than :data:`HOLE_MIN_FRAC` of the model's) are holes.
-        Holes tell nothing: the overlaps and re-fits ignore them (the mask takes the model's own
-        silhouette there) and the flow gate keeps the points on them.
+        """Check the background models against the run's first frame (:data:`FIRST_FRAME_MAX_COVERAGE`):
+        a view whose model holds the subject takes that frame outside the subject as its background,
+        the subject's place a hole.
 
         Args:
             views0: per camera (H, W, 3) BGR views of the run's first frame as recorded (the same
@@ -265,7 +258,7 @@ class KeyFrames:
         from .silhouette import Background
 
         tr, anchors = self.tracker, self.tracker.anchors
-        if anchors is None or anchors.foreground is None:
+        if anchors is None or anchors.foreground is None or not FIRST_FRAME_BACKGROUND:
             return
         und = [u(v) for v, u in zip(views0, tr.undistort)]
         und = [v if v.ndim == 3 else np.repeat(v[:, :, None], 3, axis=2) for v in und]
@@ -275,31 +268,18 @@ class KeyFrames:
         for vi, ((labels, _), d) in enumerate(zip(renders, data0)):
             model = labels > 0
             n_model = np.count_nonzero(model)
-            hole = model & ~d.mask
-            union = np.count_nonzero(model | d.mask)
-            scale = labels.shape[0] / 240
-            if FIRST_FRAME_BACKGROUND and n_model and union and \
-                    np.count_nonzero(model & d.mask) / union < BACKGROUND_MIN_IOU:
-                fg = anchors.foreground[vi]
-                anchors.foreground[vi] = ForegroundModel(Background(np.ascontiguousarray(und[vi], np.float32)),
-                                                         fg.options)   # its noise: from each image
-                r = max(1, int(round(FIRST_FRAME_HOLE_PX * scale)))
-                k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-                holes.append(cv2.dilate(model.astype(np.uint8), k).astype(bool))
-                log.info("track: %s: the background model does not explain the first frame (a subject that "
-                         "stayed in place?): its background is the first frame outside the subject",
-                         tr.cameras[vi].name)
-                continue
-            if n_model == 0 or np.count_nonzero(hole) < HOLE_MIN_FRAC * n_model:
+            if n_model == 0 or np.count_nonzero(model & d.mask) >= FIRST_FRAME_MAX_COVERAGE * n_model:
                 holes.append(None)
                 continue
-            r = max(1, int(round(HOLE_GROW_PX * scale)))
+            fg = anchors.foreground[vi]
+            anchors.foreground[vi] = ForegroundModel(Background(np.ascontiguousarray(und[vi], np.float32)),
+                                                     fg.options)   # its noise: from each image
+            r = max(1, int(round(FIRST_FRAME_HOLE_PX * labels.shape[0] / 240)))
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-            hole = cv2.dilate(hole.astype(np.uint8), k).astype(bool) & ~(d.mask & ~model)
-            holes.append(hole)
-            log.info("track: %s: the background model holds the subject on %.0f%% of its pixels at the "
-                     "first frame; those pixels are ignored by the silhouette checks", tr.cameras[vi].name,
-                     100.0 * np.count_nonzero(model & ~d.mask) / n_model)
+            holes.append(cv2.dilate(model.astype(np.uint8), k).astype(bool))
+            log.info("track: %s: the background model holds the subject (%.0f%% of the model at the first frame "
+                     "is foreground): its background is the first frame outside the subject", tr.cameras[vi].name,
+                     100.0 * np.count_nonzero(model & d.mask) / n_model)
         self.holes = holes if any(h is not None for h in holes) else None
         anchors.holes = self.holes
 

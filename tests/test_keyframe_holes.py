@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from conftest import ring_cameras
 
-from mvtrack.keyframes import HOLE_MIN_FRAC, KeyFrames
+from mvtrack.keyframes import FIRST_FRAME_MAX_COVERAGE, KeyFrames
 from mvtrack.kinematics import Pose, forward_kinematics, rest_pose
 from mvtrack.silhouette import Background
 from mvtrack.tracker import Tracker, TrackOptions
@@ -98,16 +98,16 @@ def test_no_holes_with_a_clean_background(body, rng):
     tr, kf, T, pose, views, room, renders = _scene(body, rng, subject_in_background=False)
     old = list(tr.anchors.foreground)
     kf.find_holes(views, T)
-    assert kf.holes is None   # below HOLE_MIN_FRAC everywhere
+    assert kf.holes is None
     assert all(a is b for a, b in zip(old, tr.anchors.foreground))
     iou = kf.ious(pose, [d.mask for d in tr.anchors.prepare(views)])
     assert np.all(iou > 0.9), iou   # (the mask cleaning at 160x120 costs a few percent)
-    assert 0 < HOLE_MIN_FRAC < 0.5
+    assert 0 < FIRST_FRAME_MAX_COVERAGE <= 0.5
 
 
-def test_a_partial_hole_in_a_valid_view(body, rng):
-    """A median that holds a part of the subject (here the legs) in a view whose background
-    otherwise explains the first frame: that part is a hole, the view keeps its median."""
+def test_a_background_holding_a_part_only_is_kept(body, rng):
+    """A median that holds the legs only: the view keeps its median, without holes (most of the
+    subject is foreground)."""
     cams, pose, T, renders, room, views = _base(body, rng)
     legs = [np.isin(lab, [j + 1 for j, n in enumerate(body.names) if n.startswith("shin")]) for lab, _ in renders]
     bgs = []
@@ -119,12 +119,22 @@ def test_a_partial_hole_in_a_valid_view(body, rng):
     kf = KeyFrames(tr, 30.0)
     old = list(tr.anchors.foreground)
     kf.find_holes(views, T)
-    assert all(a is b for a, b in zip(old, tr.anchors.foreground))
-    assert kf.holes is not None
-    checked = 0
-    for h, leg, (lab, _) in zip(kf.holes, legs, renders):
-        if np.count_nonzero(leg) >= HOLE_MIN_FRAC * np.count_nonzero(lab > 0):
-            checked += 1
-            assert h is not None and np.count_nonzero(h & leg) >= 0.9 * np.count_nonzero(leg)
-            assert np.count_nonzero(h & (lab > 0) & ~leg) < 0.3 * np.count_nonzero((lab > 0) & ~leg)
-    assert checked >= 2
+    assert all(a is b for a, b in zip(old, tr.anchors.foreground)) and kf.holes is None
+    assert all(np.count_nonzero(leg) > 0 for leg in legs)
+
+
+def test_an_initial_pose_off_by_centimetres_makes_no_hole(body, rng):
+    """fit-init's pose is never exact: where the model overhangs the subject the background model is
+    right, and no pixel of the overhang may become a hole (it would freeze the error in place)."""
+    cams, pose, T, renders, room, views = _base(body, rng)
+    bgs = [Background(r.astype(np.float32), np.full(r.shape[:2], 2, np.float32)) for r in room]
+    tr = Tracker(body, cams, TrackOptions(), backgrounds=bgs)
+    kf = KeyFrames(tr, 30.0)
+    off = Pose(pose.R_local.copy(), pose.t_root + np.array([0.04, -0.03, 0.0]))
+    T_off = forward_kinematics(body, off)
+    model = [lab > 0 for lab, _ in tr.renderer.render_all(T_off)]
+    masks = [d.mask for d in tr.anchors.prepare(views)]
+    overhang = [np.count_nonzero(m & ~f) / np.count_nonzero(m) for m, f in zip(model, masks)]
+    assert max(overhang) > 0.1, overhang   # the model is visibly off the subject
+    kf.find_holes(views, T_off)
+    assert kf.holes is None
