@@ -894,14 +894,16 @@ def _group_weights(terms: _Terms, n_views: int, n_parts: int, scale_px: float) -
     if len(terms.r) == 0:
         return G
     a = np.abs(terms.r)
-    order = np.argsort(terms.group, kind="stable")
-    g_sorted = terms.group[order]
-    starts = np.searchsorted(g_sorted, np.arange(n_views * n_parts))
-    ends = np.searchsorted(g_sorted, np.arange(n_views * n_parts), side="right")
-    med = np.full(n_views * n_parts, np.nan)
-    for g in range(n_views * n_parts):
-        if ends[g] - starts[g] >= GROUP_MIN_COUNT:
-            med[g] = np.median(a[order[starts[g]:ends[g]]])
+    # each group's median at once: sorted by group, then by |r| within the group; the middle
+    # element(s) of each run (the same values as np.median of each group: 0.5 (x + y) is exact)
+    order = np.lexsort((a, terms.group))
+    g_sorted, a_sorted = terms.group[order], a[order]
+    groups = np.arange(n_views * n_parts)
+    starts = np.searchsorted(g_sorted, groups)
+    cnt = np.searchsorted(g_sorted, groups, side="right") - starts
+    lo = np.clip(starts + (cnt - 1) // 2, 0, len(a) - 1)
+    hi = np.clip(starts + cnt // 2, 0, len(a) - 1)
+    med = np.where(cnt >= GROUP_MIN_COUNT, 0.5 * (a_sorted[lo] + a_sorted[hi]), np.nan)
     med = med.reshape(n_views, n_parts)
     for j in range(n_parts):
         col = med[:, j]

@@ -504,3 +504,45 @@ def test_cli_on_the_shipped_sample(body, tmp_path):
     print(f"shipped sample: {1000 * err:.1f} mm, IoU {report['mean_iou_before']} -> {report['mean_iou_after']}, "
           f"{report['seconds']} s")
     assert err < MAX_MEAN_JOINT_ERROR
+
+
+def test_group_medians_equal_numpy_median_per_group():
+    """_group_weights' one-pass group medians equal np.median of each group exactly (re-fits must not
+    change with the speed-up)."""
+    from types import SimpleNamespace
+
+    from mvtrack import fitinit as F
+
+    rng = np.random.default_rng(7)
+    lowered = 0
+    for trial in range(60):
+        n_views, n_parts = 4, 12
+        n = int(rng.integers(1, 2500))
+        group = rng.integers(0, n_views * n_parts, n)
+        if trial % 3 == 0:   # a few crowded groups, many empty
+            group = rng.choice(rng.integers(0, n_views * n_parts, 5), n)
+        r = rng.standard_normal(n) * rng.choice([0.1, 1.0, 10.0], n)
+        if trial % 4 == 0:
+            r = np.round(r, 1)   # ties
+        if trial % 2 == 0:
+            r = np.where(group // n_parts == 1, 20.0 * r, r)   # view 2 far off: its groups down-weighted
+        terms = SimpleNamespace(r=r, group=group)
+        a = np.abs(r)
+        med = np.full(n_views * n_parts, np.nan)
+        for g in range(n_views * n_parts):
+            if np.count_nonzero(group == g) >= F.GROUP_MIN_COUNT:
+                med[g] = np.median(a[group == g])
+        med = med.reshape(n_views, n_parts)
+        G = np.ones(n_views * n_parts)
+        for j in range(n_parts):
+            col = med[:, j]
+            ok = np.isfinite(col)
+            if ok.sum() < 3:
+                continue
+            ref = max(float(np.median(col[ok])), 1.5)
+            for c in np.flatnonzero(ok):
+                if col[c] > F.GROUP_OUTLIER_RATIO * ref:
+                    G[c * n_parts + j] = (F.GROUP_OUTLIER_RATIO * ref / col[c]) ** 2
+        assert np.array_equal(F._group_weights(terms, n_views, n_parts, 1.5), G), trial
+        lowered += bool(np.any(G < 1))
+    assert lowered >= 10
