@@ -102,24 +102,34 @@ REFIT_MIN_GAP = 4
 #: After this many failed re-fits in a row, re-fits are tried only every REFIT_BACKOFF frames.
 REFIT_MAX_FAILS = 3
 REFIT_BACKOFF = 15
-#: First-frame backgrounds: a view whose background model says 'background' on most of the subject at the
-#: run's first frame (less than this fraction of the model's pixels at the given pose are foreground: a
-#: temporal median of a subject that stayed in place holds the subject) takes the first frame outside the
-#: subject as its background (a static background is exact there; the noise level is estimated per
-#: image, as for a single background image), and the subject's place there, the model grown by
-#: :data:`FIRST_FRAME_HOLE_PX` (px at 240 rows), becomes a *hole*: the overlaps and re-fits take the
-#: model's own silhouette there and the flow gate keeps its points. The test is on the foreground's
-#: coverage of the model, not on their IoU: an initial pose a few centimetres off (fit-init's) covers
-#: the subject less well but its foreground is there. Measured without a background clip (harness
-#: recordings, mean joint / distal marker error, mm; before, such views lost their silhouettes): punch
-#: 60 fps 127 / 318 -> 14 / 54, kick 60 fps 79 / 235 -> 7.2 / 8.7, spin kick 120 fps 28 / 144 -> 17 / 133;
-#: the walk and the cartwheel (whose medians are good) unchanged. The per-pixel noise of the median,
-#: inflated where the subject passed, measured worse (punch 42 mm). Holes of the model pixels a
-#: background calls background in views that pass (any such pixel, not only most of them) froze an
-#: initial pose 4 cm off in place (tests/test_drift.py) and are not made.
+#: First-frame backgrounds: a view whose background model says 'background' on much of the subject at the
+#: run's first frame (less than FIRST_FRAME_MAX_COVERAGE of the model's pixels at the given pose are
+#: foreground: a temporal median of a subject that stayed in place holds the subject) takes the first
+#: frame outside the subject as its background (a static background is exact there; the noise level is
+#: estimated per image, as for a single background image), and the subject's place there, the model grown
+#: by :data:`FIRST_FRAME_HOLE_PX` (px at 240 rows), becomes a *hole*: the overlaps and re-fits take the
+#: model's own silhouette there and the flow gate keeps its points. The threshold sits between what an
+#: initial pose 5 cm off covers with a clean background (0.74-0.86 in the four views of
+#: tests/test_keyframe_holes.py) and what the medians of subjects in place cover (the simulated punch
+#: 0.44-0.56, the pitch 0.21-0.24). Measured without a background clip (harness recordings, mean joint /
+#: distal marker error, mm; before, such views lost their silhouettes): punch 60 fps 127 / 318 -> 14 / 54,
+#: kick 60 fps 79 / 235 -> 7.2 / 8.7, the 30 fps pitch 17.7 / 29 -> 8.9 / 14; the walk and the
+#: cartwheel (whose medians are good) unchanged. The per-pixel noise of the median, inflated where the
+#: subject passed, measured worse (punch 42 mm); a threshold of 0.5 (the punch's views half replaced, half
+#: with partial holes) lost the punch at frame 103.
 FIRST_FRAME_BACKGROUND = True
-FIRST_FRAME_MAX_COVERAGE = 0.5
+FIRST_FRAME_MAX_COVERAGE = 0.7
 FIRST_FRAME_HOLE_PX = 4
+#: Partial holes, in the views that keep their background model: the model pixels it calls background at
+#: the first frame, opened by a disc of this radius (px at 240 rows) -- an initial pose a few centimetres
+#: off leaves thin strips along the outline, which the opening removes, while a median that holds a part
+#: of the subject (legs that never moved) leaves solid regions -- then grown by :data:`HOLE_GROW_PX`, and
+#: kept when they cover at least :data:`HOLE_MIN_FRAC` of the model. Measured without a clip on the
+#: 3000-frame harness sequence: 69 mm mean (lost at 1875) with unopened partial holes, 509 mm (lost at
+#: 696) without any; the unopened holes froze an initial pose 4 cm off in place (tests/test_drift.py).
+HOLE_OPEN_PX = 4
+HOLE_GROW_PX = 3
+HOLE_MIN_FRAC = 0.05
 
 
 class KeyFrames:
@@ -268,15 +278,21 @@ class KeyFrames:
         for vi, ((labels, _), d) in enumerate(zip(renders, data0)):
             model = labels > 0
             n_model = np.count_nonzero(model)
-            if n_model == 0 or np.count_nonzero(model & d.mask) >= FIRST_FRAME_MAX_COVERAGE * n_model:
+            scale = labels.shape[0] / 240
+            if n_model == 0:
                 holes.append(None)
+                continue
+            if np.count_nonzero(model & d.mask) >= FIRST_FRAME_MAX_COVERAGE * n_model:
+                holes.append(_partial_hole(model, d.mask, n_model, scale))
+                if holes[-1] is not None:
+                    log.info("track: %s: the background model holds %.0f%% of the subject at the first frame; "
+                             "ignored there", tr.cameras[vi].name,
+                             100.0 * np.count_nonzero(holes[-1] & model) / n_model)
                 continue
             fg = anchors.foreground[vi]
             anchors.foreground[vi] = ForegroundModel(Background(np.ascontiguousarray(und[vi], np.float32)),
                                                      fg.options)   # its noise: from each image
-            r = max(1, int(round(FIRST_FRAME_HOLE_PX * labels.shape[0] / 240)))
-            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-            holes.append(cv2.dilate(model.astype(np.uint8), k).astype(bool))
+            holes.append(cv2.dilate(model.astype(np.uint8), _disc(FIRST_FRAME_HOLE_PX * scale)).astype(bool))
             log.info("track: %s: the background model holds the subject (%.0f%% of the model at the first frame "
                      "is foreground): its background is the first frame outside the subject", tr.cameras[vi].name,
                      100.0 * np.count_nonzero(model & d.mask) / n_model)
@@ -481,6 +497,23 @@ class KeyFrames:
             return pose, np.full(len(masks), np.nan)
         new_pose = Pose(np.array(fit.pose.R_local), np.array(fit.pose.t_root))
         return new_pose, self.ious(new_pose, masks)
+
+
+def _disc(radius: float) -> np.ndarray:
+    r = max(1, int(round(radius)))
+    import cv2
+
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def _partial_hole(model: np.ndarray, mask: np.ndarray, n_model: int, scale: float):
+    """(H, W) bool hole of a view that keeps its background model (see :data:`HOLE_OPEN_PX`), or None."""
+    import cv2
+
+    missed = cv2.morphologyEx((model & ~mask).astype(np.uint8), cv2.MORPH_OPEN, _disc(HOLE_OPEN_PX * scale))
+    if np.count_nonzero(missed) < HOLE_MIN_FRAC * n_model:
+        return None
+    return cv2.dilate(missed, _disc(HOLE_GROW_PX * scale)).astype(bool) & ~(mask & ~model)
 
 
 def _r4(x) -> float:

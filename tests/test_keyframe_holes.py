@@ -17,7 +17,7 @@ from mvtrack.kinematics import Pose, forward_kinematics, rest_pose
 from mvtrack.silhouette import Background
 from mvtrack.tracker import Tracker, TrackOptions
 
-SIZE = (160, 120)
+SIZE = (320, 240)
 
 
 def _paint(renders, room):
@@ -40,7 +40,7 @@ def _raised_arm(body, pose, deg=100.0):
 
 def _base(body, rng):
     """4 ring cameras, the rest pose, its renders, random rooms and the painted views."""
-    cams = ring_cameras(size=SIZE, f=150.0)
+    cams = ring_cameras(size=SIZE, f=300.0)
     pose = rest_pose(body)
     T = forward_kinematics(body, pose)
     renders = Tracker(body, cams, TrackOptions(refit=False)).renderer.render_all(T)
@@ -102,25 +102,35 @@ def test_no_holes_with_a_clean_background(body, rng):
     assert all(a is b for a, b in zip(old, tr.anchors.foreground))
     iou = kf.ious(pose, [d.mask for d in tr.anchors.prepare(views)])
     assert np.all(iou > 0.9), iou   # (the mask cleaning at 160x120 costs a few percent)
-    assert 0 < FIRST_FRAME_MAX_COVERAGE <= 0.5
+    assert 0.5 <= FIRST_FRAME_MAX_COVERAGE < 0.9
 
 
-def test_a_background_holding_a_part_only_is_kept(body, rng):
-    """A median that holds the legs only: the view keeps its median, without holes (most of the
-    subject is foreground)."""
+def test_a_background_holding_a_part_is_a_partial_hole(body, rng):
+    """A median that holds the chest only (a subject that moved all but its trunk): the view keeps its
+    median and the chest becomes a hole; the rest of the subject does not."""
+    from mvtrack.keyframes import HOLE_MIN_FRAC
+
     cams, pose, T, renders, room, views = _base(body, rng)
-    legs = [np.isin(lab, [j + 1 for j, n in enumerate(body.names) if n.startswith("shin")]) for lab, _ in renders]
+    chest = [lab == body.index["chest"] + 1 for lab, _ in renders]
     bgs = []
-    for v, r, leg in zip(views, room, legs):
+    for v, r, c in zip(views, room, chest):
         m = r.astype(np.float32)
-        m[leg] = v[leg]
+        m[c] = v[c]
         bgs.append(Background(m, np.full(r.shape[:2], 2, np.float32)))
     tr = Tracker(body, cams, TrackOptions(), backgrounds=bgs)
     kf = KeyFrames(tr, 30.0)
     old = list(tr.anchors.foreground)
     kf.find_holes(views, T)
-    assert all(a is b for a, b in zip(old, tr.anchors.foreground)) and kf.holes is None
-    assert all(np.count_nonzero(leg) > 0 for leg in legs)
+    assert all(a is b for a, b in zip(old, tr.anchors.foreground))   # medians kept
+    assert kf.holes is not None
+    checked = 0
+    for h, c, (lab, _) in zip(kf.holes, chest, renders):
+        rest = (lab > 0) & ~c
+        if np.count_nonzero(c) >= 3 * HOLE_MIN_FRAC * np.count_nonzero(lab > 0):   # front and back (side: too thin)
+            checked += 1
+            assert h is not None and np.count_nonzero(h & c) >= 0.8 * np.count_nonzero(c)
+            assert np.count_nonzero(h & rest) < 0.3 * np.count_nonzero(rest)
+    assert checked >= 2
 
 
 def test_an_initial_pose_off_by_centimetres_makes_no_hole(body, rng):
