@@ -306,7 +306,7 @@ def test_simulated_pitch_four_views_no_lost_frame(simulated):
     s = _cli_track_eval(folder, "poses.jsonl")
     assert s["frames"] == 91 and s["lost_frames"] == 0, s
     # without a clip of the empty scene: the temporal-median background holds the subject throwing
-    # in place in two of the four views, which lose their silhouettes (measured 17.7 mm)
+    # in place in two of the four views, which take the first frame as background (measured 8.9 mm)
     assert s["joint_mean_mm"] < 20, s
 
 
