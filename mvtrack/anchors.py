@@ -1112,11 +1112,14 @@ def foreground_models(backgrounds: Sequence[Background], undistorters=None,
     return out
 
 
-def backgrounds_from_video(rig, paths, n_samples: int | None = None, max_scan: int = 300) -> list[Background]:
+def backgrounds_from_video(rig, paths, n_samples: int | None = None, max_scan: int = 300,
+                           stop=None) -> list[Background]:
     """Per camera temporal-median background of frames sampled evenly across the video(s).
 
-    Each sample is read by seeking (the video is not decoded twice); a sample that cannot
-    be read (a video that ends early) is skipped. The median needs the subject to move
+    Each sample is the frame a seek to it reads (:func:`mvtrack.video.read_frames_at`: samples
+    close together are reached by decoding forward on one capture, which costs less than
+    OpenCV's seeks; the video is not decoded twice); a sample that cannot be read (a video
+    that ends early) is skipped. The median needs the subject to move
     away from every pixel in most samples: for a subject that stays in one place, record
     and give a clip of the empty scene instead.
 
@@ -1125,13 +1128,15 @@ def backgrounds_from_video(rig, paths, n_samples: int | None = None, max_scan: i
         paths: the video file(s) (a background clip or the recording itself).
         n_samples: frames sampled (default :data:`BACKGROUND_SAMPLES`).
         max_scan: frames read when the length is unknown.
+        stop: a :class:`threading.Event`; once set, the sampling ends and ``[]`` is returned
+            (a background nobody waits for).
 
     Raises:
         VideoError: no frame could be read.
     """
     from .errors import VideoError
     from .silhouette import background_from_frames, sample_indices
-    from .video import open_video
+    from .video import open_video, read_frames_at
 
     k = BACKGROUND_SAMPLES if n_samples is None else n_samples
     src = open_video(rig, paths)
@@ -1141,7 +1146,7 @@ def backgrounds_from_video(rig, paths, n_samples: int | None = None, max_scan: i
         try:
             for i, views in enumerate(src):
                 frames.append(views)
-                if i + 1 >= (max_scan if n is None else n):
+                if i + 1 >= (max_scan if n is None else n) or (stop is not None and stop.is_set()):
                     break
         except VideoError:
             pass
@@ -1149,12 +1154,9 @@ def backgrounds_from_video(rig, paths, n_samples: int | None = None, max_scan: i
         frames = [frames[i] for i in sample_indices(len(frames), k)]
     else:
         src.close()
-        for i in sample_indices(n, k):
-            try:
-                with open_video(rig, paths, start=i, max_frames=1) as one:
-                    frames.extend(one)
-            except VideoError:
-                continue
+        frames = [views for _, views in read_frames_at(rig, paths, sample_indices(n, k), stop=stop)]
+    if stop is not None and stop.is_set():
+        return []
     if not frames:
         raise VideoError(f"{paths[0]}: no frame to build the background from")
     return [background_from_frames([f[c] for f in frames]) for c in range(len(rig.cameras))]

@@ -14,6 +14,10 @@ paper's eq. 2).
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import io
+import json
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -244,10 +248,9 @@ def _tapered_cylinder_mesh(a, b, r0, r1, scale=(1.0, 1.0), sections=PRIMITIVE_SE
     return mesh
 
 
-def shape_to_mesh(node: Node, base_dir: str | None):
-    """One shape description -> trimesh.Trimesh (vertices in the part frame)."""
-    import trimesh
-
+def _shape_recipe(node: Node, base_dir: str | None) -> tuple[dict, dict]:
+    """Validate one shape description (no trimesh): (what it builds, as JSON-able values that key the
+    mesh cache; the build arguments)."""
     node.mapping(required=["kind"], optional=["path", "from", "to", "radius", "radius_from",
                                               "radius_to", "scale", "center", "extents", "radii"])
     kind = node["kind"].str(SHAPE_KINDS)
@@ -257,17 +260,14 @@ def shape_to_mesh(node: Node, base_dir: str | None):
         path = rel if os.path.isabs(rel) or base_dir is None else os.path.join(base_dir, rel)
         if not os.path.exists(path):
             raise node["path"].error(f"mesh file not found: {path}")
-        try:
-            mesh = trimesh.load(path, force="mesh", process=True)
-        except Exception as exc:  # trimesh raises many types
-            raise node["path"].error(f"cannot read mesh {path}: {exc}") from None
-        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-            raise node["path"].error(f"mesh {path} has no triangles")
-        if not np.all(np.isfinite(mesh.vertices)):
-            raise node["path"].error(f"mesh {path} has non-finite vertices")
-        if node.has("scale"):
-            mesh.apply_scale(node["scale"].float(positive=True))
-        return mesh
+        scale = node["scale"].float(positive=True) if node.has("scale") else None
+        try:   # the file's bytes key the cache (a cache miss when unreadable: trimesh reports it)
+            with open(path, "rb") as fh:
+                digest = hashlib.sha256(fh.read()).hexdigest()
+        except OSError:
+            digest = None
+        return ({"kind": kind, "file": os.path.basename(path), "sha256": digest, "scale": scale},
+                {"kind": kind, "path": path, "scale": scale, "node": node})
     if kind in ("capsule", "tapered_cylinder"):
         allowed = ["kind", "from", "to", "scale"] + (["radius"] if kind == "capsule" else ["radius_from", "radius_to"])
         node.mapping(required=allowed[:3] + allowed[4:], optional=["scale"])
@@ -282,34 +282,197 @@ def shape_to_mesh(node: Node, base_dir: str | None):
         sc = node["scale"].array((2,)) if node.has("scale") else np.ones(2)
         if np.any(sc <= 0):
             raise node["scale"].error("expected positive scale factors")
-        return _tapered_cylinder_mesh(a, b, r0, r1, tuple(sc), caps="round" if kind == "capsule" else "flat")
+        caps = "round" if kind == "capsule" else "flat"
+        return ({"kind": kind, "from": a.tolist(), "to": b.tolist(), "r0": r0, "r1": r1, "scale": sc.tolist(),
+                 "caps": caps},
+                {"kind": kind, "a": a, "b": b, "r0": r0, "r1": r1, "scale": tuple(sc), "caps": caps})
     if kind == "box":
         node.mapping(required=["kind", "extents"], optional=["center"])
         ext = node["extents"].vec3()
         if np.any(ext <= 0):
             raise node["extents"].error("expected positive extents")
         c = node["center"].vec3() if node.has("center") else np.zeros(3)
-        mesh = trimesh.creation.box(extents=ext)
-        mesh.apply_translation(c)
-        return mesh
+        return {"kind": kind, "extents": ext.tolist(), "center": c.tolist()}, {"kind": kind, "extents": ext, "center": c}
     # ellipsoid
     node.mapping(required=["kind", "radii"], optional=["center"])
     radii = node["radii"].vec3()
     if np.any(radii <= 0):
         raise node["radii"].error("expected positive radii")
     c = node["center"].vec3() if node.has("center") else np.zeros(3)
+    return {"kind": kind, "radii": radii.tolist(), "center": c.tolist()}, {"kind": kind, "radii": radii, "center": c}
+
+
+def _build_shape(args: dict):
+    """The trimesh.Trimesh of one validated shape (:func:`_shape_recipe`'s build arguments)."""
+    import trimesh
+
+    kind = args["kind"]
+    if kind == "mesh":
+        node, path = args["node"], args["path"]
+        try:
+            mesh = trimesh.load(path, force="mesh", process=True)
+        except Exception as exc:  # trimesh raises many types
+            raise node["path"].error(f"cannot read mesh {path}: {exc}") from None
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise node["path"].error(f"mesh {path} has no triangles")
+        if not np.all(np.isfinite(mesh.vertices)):
+            raise node["path"].error(f"mesh {path} has non-finite vertices")
+        if args["scale"] is not None:
+            mesh.apply_scale(args["scale"])
+        return mesh
+    if kind in ("capsule", "tapered_cylinder"):
+        return _tapered_cylinder_mesh(args["a"], args["b"], args["r0"], args["r1"], args["scale"], caps=args["caps"])
+    if kind == "box":
+        mesh = trimesh.creation.box(extents=args["extents"])
+        mesh.apply_translation(args["center"])
+        return mesh
     mesh = trimesh.creation.icosphere(subdivisions=2)
-    mesh.apply_scale(radii)
-    mesh.apply_translation(c)
+    mesh.apply_scale(args["radii"])
+    mesh.apply_translation(args["center"])
     return mesh
 
 
-def _shapes_to_mesh(node: Node, base_dir: str | None):
-    import trimesh
+def shape_to_mesh(node: Node, base_dir: str | None):
+    """One shape description -> trimesh.Trimesh (vertices in the part frame)."""
+    return _build_shape(_shape_recipe(node, base_dir)[1])
 
-    items = node.list(min_len=1) if isinstance(node.value, list) else [node]
-    meshes = [shape_to_mesh(n, base_dir) for n in items]
-    return meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
+
+def _shape_items(node: Node) -> list[Node]:
+    return node.list(min_len=1) if isinstance(node.value, list) else [node]
+
+
+def _build_part_mesh(builds: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, faces) of a part's validated shapes (trimesh: built, concatenated)."""
+    meshes = [_build_shape(b) for b in builds]
+    if len(meshes) == 1:
+        mesh = meshes[0]
+    else:
+        import trimesh
+
+        mesh = trimesh.util.concatenate(meshes)
+    return np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)
+
+
+# ---------------------------------------------------------------------------
+# the mesh cache: a warm start neither builds the primitives nor imports trimesh (0.6 s)
+
+#: Version of the mesh code of this module; the cache key also holds this file's bytes, the
+#: versions of trimesh and numpy and numpy's CPU features (its trigonometry may differ by them).
+MESH_CODE_VERSION = 1
+#: Folder of the cache (default ``$XDG_CACHE_HOME/mvtrack``, else ``~/.cache/mvtrack``);
+#: ``0`` or ``off`` turns the cache off.
+ENV_CACHE = "MVTRACK_CACHE"
+_CACHE_SALT: list[str] = []
+
+
+def cache_dir() -> str | None:
+    """The cache folder, None when the cache is off."""
+    env = os.environ.get(ENV_CACHE, "").strip()
+    if env.lower() in ("0", "off", "no", "false"):
+        return None
+    if env:
+        return env
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "mvtrack")
+
+
+def cache_salt() -> str:
+    """What every cached mesh (and mesh check) depends on besides its own description."""
+    if not _CACHE_SALT:
+        try:
+            from importlib.metadata import version
+
+            trimesh_version = version("trimesh")
+        except Exception:  # not installed as a distribution: no cache
+            trimesh_version = None
+        try:
+            from numpy._core._multiarray_umath import __cpu_features__ as feats
+        except ImportError:  # numpy < 2
+            from numpy.core._multiarray_umath import __cpu_features__ as feats
+        with open(__file__, "rb") as fh:
+            code = hashlib.sha256(fh.read()).hexdigest()
+        _CACHE_SALT.append(json.dumps([MESH_CODE_VERSION, code, trimesh_version, np.__version__,
+                                       sorted(k for k, v in feats.items() if v)]))
+    return _CACHE_SALT[0]
+
+
+def cache_key(*what) -> str | None:
+    """Hex key of JSON-able ``what`` (with :func:`cache_salt`); None when the cache is off."""
+    if cache_dir() is None or json.loads(cache_salt())[2] is None:
+        return None
+    return hashlib.sha256(json.dumps([cache_salt(), what], sort_keys=True).encode()).hexdigest()
+
+
+def cache_read(name: str) -> bytes | None:
+    """The bytes of cache entry ``name``, None when absent or unreadable."""
+    folder = cache_dir()
+    if folder is None:
+        return None
+    try:
+        with open(os.path.join(folder, name), "rb") as fh:
+            return fh.read()
+    except OSError:
+        return None
+
+
+def cache_write(name: str, data: bytes) -> None:
+    """Store cache entry ``name`` atomically (a temporary file renamed); failures are ignored."""
+    import tempfile
+
+    folder = cache_dir()
+    if folder is None:
+        return
+    tmp = None
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", dir=folder)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, os.path.join(folder, name))
+        tmp = None
+    except OSError:
+        pass
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
+def _cached_mesh(key: str | None) -> tuple[np.ndarray, np.ndarray] | None:
+    data = None if key is None else cache_read(f"mesh-{key}.npz")
+    if data is None:
+        return None
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            v, f = z["vertices"], z["faces"]
+        if (v.dtype != np.float64 or v.ndim != 2 or v.shape[1] != 3 or f.dtype != np.int64 or f.ndim != 2
+                or f.shape[1] != 3 or len(f) == 0 or f.min() < 0 or f.max() >= len(v)
+                or not np.all(np.isfinite(v))):
+            return None
+        return np.ascontiguousarray(v), np.ascontiguousarray(f)
+    except Exception:  # a damaged entry: build instead
+        return None
+
+
+def _store_mesh(key: str | None, v: np.ndarray, f: np.ndarray) -> None:
+    if key is None:
+        return
+    buf = io.BytesIO()
+    np.savez(buf, vertices=v, faces=f)
+    cache_write(f"mesh-{key}.npz", buf.getvalue())
+
+
+def _part_mesh(shape: Node, base_dir: str | None) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, faces) of one part's shape(s): from the cache, else built with trimesh (and cached)."""
+    recipes = [_shape_recipe(n, base_dir) for n in _shape_items(shape)]
+    keys = [r[0] for r in recipes]
+    key = None if any(k.get("sha256", "") is None for k in keys) else cache_key("part-mesh", keys)
+    hit = _cached_mesh(key)
+    if hit is not None:
+        return hit
+    v, f = _build_part_mesh([r[1] for r in recipes])
+    _store_mesh(key, v, f)
+    return v, f
 
 
 def body_from_node(root: Node, base_dir: str | None) -> Body:
@@ -343,14 +506,13 @@ def body_from_node(root: Node, base_dir: str | None) -> Body:
         if len(set(dofs)) != len(dofs):
             raise dn.error("a dof is listed twice")
         dof = tuple(d for d in DOF_NAMES if d in dofs)
-        mesh = _shapes_to_mesh(pn["shape"], base_dir)
+        vertices, faces = _part_mesh(pn["shape"], base_dir)
         markers = {}
         if pn.has("markers"):
             for mname, mn in pn["markers"].items():
                 markers[mname] = mn.vec3().tolist()
         parts.append(Part(name=pname, parent=parent, joint=joint, dof=dof,
-                          vertices=np.asarray(mesh.vertices, float),
-                          faces=np.asarray(mesh.faces, np.int64), markers=markers,
+                          vertices=vertices, faces=faces, markers=markers,
                           shape=pn["shape"].value))
         seen.add(pname)
     if root_count == 0:

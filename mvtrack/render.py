@@ -281,14 +281,30 @@ def _resolve_backend(backend: str) -> str:
 
 
 def _meshes_are_closed(body) -> bool:
-    """True if every part mesh is a closed, outward-oriented volume (back faces may be culled)."""
+    """True if every part mesh is a closed, outward-oriented volume (back faces may be culled).
+
+    trimesh's ``is_volume`` of every part, kept in the mesh cache (:func:`mvtrack.body.cache_key`)
+    under a hash of the meshes' arrays, so that a warm start does not import trimesh (0.6 s)."""
+    import hashlib
+
+    from .body import cache_key, cache_read, cache_write
+
+    h = hashlib.sha256()
+    for p in body.parts:
+        for a in (np.ascontiguousarray(p.vertices, np.float64), np.ascontiguousarray(p.faces, np.int64)):
+            h.update(repr(a.shape).encode())
+            h.update(a.tobytes())
+    key = cache_key("meshes-closed", h.hexdigest())
+    name = None if key is None else f"closed-{key}"
+    hit = None if name is None else cache_read(name)
+    if hit in (b"0", b"1"):
+        return hit == b"1"
     import trimesh
 
-    for p in body.parts:
-        m = trimesh.Trimesh(p.vertices, p.faces, process=False)
-        if not m.is_volume:
-            return False
-    return True
+    closed = all(trimesh.Trimesh(p.vertices, p.faces, process=False).is_volume for p in body.parts)
+    if name is not None:
+        cache_write(name, b"1" if closed else b"0")
+    return closed
 
 
 class Renderer:

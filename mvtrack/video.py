@@ -120,6 +120,10 @@ class _Input:
         ok, frame = self.cap.read()
         return frame if ok and frame is not None else None
 
+    def grab(self) -> bool:
+        """Decode the next frame without converting it to BGR (a frame passed over)."""
+        return bool(self.cap.grab())
+
     def release(self) -> None:
         cap = getattr(self, "cap", None)
         if cap is not None:
@@ -261,30 +265,37 @@ class VideoSource:
             self.close()
             self._open()
         self._consumed = True
-        inputs = self._inputs
         i = self.start
         count = 0
         try:
             while self.max_frames is None or count < self.max_frames:
-                raw = [inp.read() for inp in inputs]
-                got = [r is not None for r in raw]
-                if not any(got):
-                    if self.total_frames is not None and i < self.total_frames:
-                        raise VideoError(_ended_msg(inputs[0].path, i, f"the file header says "
-                                                    f"{self.total_frames} frames"))
-                    if i == self.start:
-                        raise VideoError(f"{inputs[0].path}: video is empty (no readable frame"
-                                         f"{'' if i == 0 else f' from frame {i}'})")
+                views = self._read_views(i)
+                if views is None:
                     return
-                if not all(got):
-                    bad = got.index(False)
-                    other = inputs[got.index(True)].path
-                    raise VideoError(_ended_msg(inputs[bad].path, i, f"{other} has frame {i}"))
-                yield i, self._views(raw, i)
+                yield i, views
                 i += 1
                 count += 1
         finally:
             self.close()
+
+    def _read_views(self, i: int) -> list[np.ndarray] | None:
+        """The views of the next frame (index ``i``), None at the end of the video(s)."""
+        inputs = self._inputs
+        raw = [inp.read() for inp in inputs]
+        got = [r is not None for r in raw]
+        if not any(got):
+            if self.total_frames is not None and i < self.total_frames:
+                raise VideoError(_ended_msg(inputs[0].path, i, f"the file header says "
+                                            f"{self.total_frames} frames"))
+            if i == self.start:
+                raise VideoError(f"{inputs[0].path}: video is empty (no readable frame"
+                                 f"{'' if i == 0 else f' from frame {i}'})")
+            return None
+        if not all(got):
+            bad = got.index(False)
+            other = inputs[got.index(True)].path
+            raise VideoError(_ended_msg(inputs[bad].path, i, f"{other} has frame {i}"))
+        return self._views(raw, i)
 
     def __iter__(self) -> Iterator[list[np.ndarray]]:
         for _, views in self.frames():
@@ -332,6 +343,67 @@ def _bgr(f: np.ndarray) -> np.ndarray:
     if f.shape[2] == 4:
         return np.ascontiguousarray(f[:, :, :3])
     return f
+
+
+#: Frames :func:`read_frames_at` decodes forward on one capture to reach the next frame asked for,
+#: rather than a seek: OpenCV's seek decodes from the key frame before ``frame - 16`` (17 to 28
+#: frames of OpenCV's FFV1 with key frames every 12), after opening the file again.
+FORWARD_MAX_GAP = 32
+
+
+def read_frames_at(rig, paths: str | os.PathLike | Sequence[str | os.PathLike], indices: Sequence[int],
+                   max_gap: int = FORWARD_MAX_GAP, stop=None) -> list[tuple[int, list[np.ndarray]]]:
+    """``(index, views)`` of the frames ``indices`` (increasing), the views those of
+    ``open_video(rig, paths, start=i, max_frames=1)`` of each (the frames that one cannot read are
+    left out, as a caller skipping that one's :class:`VideoError` would).
+
+    A frame at most ``max_gap`` frames after the last one read is reached by decoding forward on
+    the same capture(s) (``grab``, no BGR conversion), any other by that seek; a frame the forward
+    decoding cannot read is tried by the seek. ``stop`` (a :class:`threading.Event`): once set, the
+    frames read so far are returned.
+    """
+    out: list[tuple[int, list[np.ndarray]]] = []
+    src: VideoSource | None = None
+    nxt = -1   # the index of the frame src reads next
+    prev = -1
+    try:
+        for i in indices:
+            if stop is not None and stop.is_set():
+                break
+            i = int(i)
+            if i <= prev:
+                raise ValueError(f"indices: expected increasing frame indices, got {i} after {prev}")
+            prev = i
+            views = None
+            if src is not None and 0 <= i - nxt <= max_gap:
+                try:
+                    if all(inp.grab() for _ in range(i - nxt) for inp in src._inputs):
+                        views = src._read_views(i)
+                except VideoError:
+                    views = None
+                nxt = i + 1
+                if views is None:   # the forward decoding failed: the seek decides
+                    src.close()
+                    src = None
+            if views is None:
+                if src is not None:
+                    src.close()
+                    src = None
+                try:
+                    src = open_video(rig, paths, start=i)
+                    views = src._read_views(i)
+                    nxt = i + 1
+                except VideoError:
+                    views = None
+                if views is None and src is not None:
+                    src.close()
+                    src = None
+            if views is not None:
+                out.append((i, views))
+    finally:
+        if src is not None:
+            src.close()
+    return out
 
 
 def open_video(rig, paths: str | os.PathLike | Sequence[str | os.PathLike], start: int = 0,

@@ -17,7 +17,8 @@ project's own renderer and back-projected). Tables:
   ``keyframes`` and ``refit`` timings of the pose lines) and the process with
   ``--no-refit``; and its start-up split (the ``start-up`` log line of
   ``mvtrack track``: imports, body meshes, background model, first frame with
-  the numba cache loads).
+  the numba cache loads), warm (the body's meshes from the mesh cache of
+  :mod:`mvtrack.body`, as from the second run on) and with an empty mesh cache.
 
 ``MVTRACK_BENCH_BASELINE=DIR`` (a source tree, e.g. a ``git worktree`` of an
 older commit) also runs the process rows with that tree's code, interleaved with
@@ -178,11 +179,12 @@ ENV_BASELINE = "MVTRACK_BENCH_BASELINE"
 ENV_PARTS = "MVTRACK_BENCH_TRACK"
 
 
-def _run_process(args, timeout=PROCESS_TIMEOUT_S, tree: str | None = None) -> tuple[float, float, str]:
+def _run_process(args, timeout=PROCESS_TIMEOUT_S, tree: str | None = None,
+                 extra_env: dict | None = None) -> tuple[float, float, str]:
     """(wall s, CPU s of the child: user + system, its stderr); ``tree``: run that source tree's code."""
     import resource
 
-    env = dict(os.environ, MVTRACK_PROGRESS="0")
+    env = dict(os.environ, MVTRACK_PROGRESS="0", **(extra_env or {}))
     if tree is not None:
         env["PYTHONPATH"] = tree
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -193,6 +195,11 @@ def _run_process(args, timeout=PROCESS_TIMEOUT_S, tree: str | None = None) -> tu
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime), p.stderr
 
+
+#: The mesh cache's folder (:data:`mvtrack.body.ENV_CACHE`): the process runs use the user's (warm after
+#: the first run); the start-up table adds a row of this tree with an empty one.
+ENV_MESH_CACHE = "MVTRACK_CACHE"
+COLD_ROW = "this tree, empty mesh cache"
 
 #: Start-up parts of the ``start-up`` log line of ``mvtrack track`` (name in the line, column).
 STARTUP_PARTS = (("command line", "command-line imports (s)"), ("imports", "library imports (s)"),
@@ -322,16 +329,21 @@ def _process_tables(report, body, Ts, views4) -> None:
         for codec, video in videos.items():
             base = [os.path.join(tmp, "rig.yaml"), video, "--body", default_body_path(),
                     "--init", os.path.join(tmp, "init.jsonl")]
-            # start-up: a run of the initial frame and one solved frame (best of REPEATS), trees interleaved
+            # start-up: a run of the initial frame and one solved frame (best of REPEATS), trees interleaved;
+            # this tree also with an empty mesh cache (a first run: trimesh builds the body's meshes)
             starts = {name: [] for name, _ in trees}
-            for _ in range(REPEATS):
+            cold = []
+            for r in range(REPEATS):
                 for name, tree in trees:
                     starts[name].append(_run_process(base + ["--frames", "2", "-o", os.path.join(tmp, "p.jsonl")],
                                                      tree=tree))
+                cold.append(_run_process(base + ["--frames", "2", "-o", os.path.join(tmp, "p.jsonl")],
+                                         extra_env={ENV_MESH_CACHE: os.path.join(tmp, f"cache_{codec}_{r}")}))
             startup = {}
-            for name, _ in trees:
-                wall, _, err = min(starts[name])
-                startup[name] = wall
+            for name, runs in [(name, starts[name]) for name, _ in trees] + [(COLD_ROW, cold)]:
+                wall, _, err = min(runs)
+                if name != COLD_ROW:
+                    startup[name] = wall
                 sp = startup_split(err)
                 split_rows.append([codec, name, wall, sp.get("total", "")]
                                   + [sp.get(key, "") for key, _ in STARTUP_PARTS])

@@ -30,24 +30,30 @@ class _Job:
     """``fn(*args)`` in a thread; :meth:`result` waits and returns it (or raises its error).
 
     The start-up overlaps the background model's video decoding (OpenCV releases the GIL)
-    with the imports of the body's meshes (trimesh), loading the body and the first loads of
-    the numba caches (about 1.5 s of the 3.7 s start-up logged on the bench walk's FFV1 video;
-    the background alone, 15 samples that OpenCV seeks to by decoding 16 frames each, takes
-    about 3 s there).
+    with the tracker's imports, loading the body (its meshes from the mesh cache) and the first
+    loads of the numba caches (about 1.2 s of the 2.7 s start-up logged on the bench walk's FFV1
+    video; the background alone, 300 frames decoded forward to its 15 samples and their medians,
+    takes about 1.3 s there when the other core is free).
     """
 
     def __init__(self, fn, *args):
         self._out = None
         self._exc: BaseException | None = None
+        #: set by :meth:`cancel`; ``fn`` gets it as its ``stop`` argument
+        self.stop = threading.Event()
         self._thread = threading.Thread(target=self._run, args=(fn, args), name="mvtrack-background",
                                         daemon=True)
         self._thread.start()
 
     def _run(self, fn, args) -> None:
         try:
-            self._out = fn(*args)
+            self._out = fn(*args, stop=self.stop)
         except BaseException as exc:  # handed to the caller
             self._exc = exc
+
+    def cancel(self) -> None:
+        """Ask ``fn`` to stop early; its result (or error) is not wanted."""
+        self.stop.set()
 
     def result(self):
         self._thread.join()
@@ -56,17 +62,30 @@ class _Job:
         return self._out
 
 
-def _load_backgrounds(sub, paths, background: tuple):
-    """Per camera backgrounds: the given clip or images, else the temporal median of the video."""
+def _load_backgrounds(sub, paths, background: tuple, stop=None):
+    """Per camera backgrounds: the given clip or images, else the temporal median of the video
+    (``stop``: an event that ends the sampling early, when the result is not wanted)."""
     if background:
         from .fit_init import _backgrounds
 
         return _backgrounds(sub, paths, background)
     from ..anchors import backgrounds_from_video
 
-    out = backgrounds_from_video(sub, paths)
-    log.info("background: temporal median of frames sampled across the video")
+    out = backgrounds_from_video(sub, paths, stop=stop)
+    if stop is None or not stop.is_set():
+        log.info("background: temporal median of frames sampled across the video")
     return out
+
+
+def _background_job(sub, paths, background: tuple) -> _Job:
+    """:func:`_load_backgrounds` in a thread; the modules it uses are imported first, here: two
+    threads importing the same modules at once may see each other's half-imported modules."""
+    from .. import silhouette, video  # noqa: F401
+    if background:
+        from . import fit_init  # noqa: F401
+    else:
+        from .. import anchors  # noqa: F401
+    return _Job(_load_backgrounds, sub, paths, background)
 
 
 def _warm_up(body, cameras, T, backend: str) -> None:
@@ -135,31 +154,40 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
     from ._startup import T0
 
     marks = [("command line", time.perf_counter())]   # the start-up split, logged at the end
-    from dataclasses import replace
-
-    from ..body import load_body
-    from ..errors import InputError
-    from ..posefile import PoseReader, PoseWriter
     from ..rig import load_rig
-    from ..tracker import TrackOptions, track
-    from ..video import open_video
 
     if resume and output == "-":
         raise click.UsageError("--resume continues an output file; it cannot be used with -o -")
-    marks.append(("imports", time.perf_counter()))
     rig = load_rig(rig_path)
     sub, idx = _camera_subset(rig, cameras)
     paths = list(videos)
     if rig.layout.kind == "separate" and cameras and len(paths) == len(rig.cameras):
         paths = [paths[i] for i in idx]
+    # the background model decodes in a thread while the tracker's modules, the body, the initial
+    # pose and the caches load: started before the imports when the options likely need it (the
+    # defaults re-fit), checked against the options once they are known
+    bg_job = _background_job(sub, paths, tuple(background)) if refit is not False or silhouette else None
+    from dataclasses import replace
+
+    from ..body import load_body
+    from ..errors import InputError
+    from ..posefile import PoseReader, PoseWriter
+    from ..tracker import TrackOptions, track
+    from ..video import open_video
+
+    marks.append(("imports", time.perf_counter()))
     opts = TrackOptions(backend=backend)
     changes = {k: v for k, v in dict(iterations=iterations, levels=levels, robust=robust, predict=predict,
                                       joint_limits=joint_limits, visibility=visibility, silhouette=silhouette,
                                       silhouette_weight=silhouette_weight, template=template,
                                       template_weight=template_weight, refit=refit).items() if v is not None}
     opts = replace(opts, **changes)
-    # the background model decodes in a thread while the body, the initial pose and the caches load
-    bg_job = _Job(_load_backgrounds, sub, paths, tuple(background)) if opts.silhouette or opts.refit else None
+    if not (opts.silhouette or opts.refit):
+        if bg_job is not None:   # not needed after all: stop its decoding, drop its result
+            bg_job.cancel()
+        bg_job = None
+    elif bg_job is None:
+        bg_job = _background_job(sub, paths, tuple(background))
     body = load_body(body_path)
     marks.append(("body", time.perf_counter()))
     init = None
