@@ -27,6 +27,16 @@ one solve per iteration:
     with the key frame as the texture). Points are used in a view only where
     the render at the reference pose shows them (their part, at their depth).
     Re-registered at trusted key frames (:mod:`mvtrack.keyframes`).
+(c) **edges** (off by default): the model's outline points (the same ones as
+    (a)) against the edges of each view's image (Canny on the grey view): the
+    residual is the unsigned distance (level px) from the point's projection to
+    the nearest image edge, truncated at :data:`EDGE_CUT_PX` (no pull from
+    farther), Huber with a small threshold (on a busy background the nearest
+    edge is often not the body's: a far one must not pull). Needs no background
+    model. Weighted so that an outline point on a unit slope of the field
+    carries ``edge_weight`` times the information of an average flow point
+    (most outline points lie where the truncated field is flat or at its
+    floor; their mean information would inflate the weight).
 
 Pure computation on arrays (numba kernels); the tracker owns the loop.
 """
@@ -100,6 +110,15 @@ MAD_TO_SIGMA = 1.4826
 TEMPLATE_MIN_SIGMA = 3.0
 #: Huber constant of the template residual in units of its robust scale.
 TEMPLATE_ROBUST_K = 1.345
+#: Canny hysteresis thresholds of the edge term (grey levels of the undistorted uint8 grey view;
+#: cv2.Canny's 3x3 Sobel, L1 gradient magnitude).
+EDGE_CANNY_LOW = 40.0
+EDGE_CANNY_HIGH = 100.0
+#: The edge-distance field is truncated here (level-0 px): a model outline point farther than this
+#: from every image edge does not pull (the field is flat there).
+EDGE_CUT_PX = 10.0
+#: Huber threshold of the edge residual (level px): small, so a wrong nearest edge pulls boundedly.
+EDGE_HUBER_PX = 1.0
 
 
 # ---------------------------------------------------------------------------
@@ -270,13 +289,16 @@ class SilhouetteFrame:
     """One view of one frame: its foreground mask and the distance-field stacks per level.
 
     Attributes:
-        mask: (H, W) bool foreground silhouette (level 0).
+        mask: (H, W) bool foreground silhouette (level 0); None without a background model.
         stacks: per pyramid level (h, w, 3) float32 ``(D, Dx, Dy)``, ``D`` the signed
             distance (level px, negative inside) to the silhouette's boundary.
+        edges: per pyramid level (h, w, 3) float32 ``(E, Ex, Ey)``, ``E`` the unsigned distance
+            (level px) to the nearest image edge (:func:`edge_stacks`); None when the edge term is off.
     """
 
-    mask: np.ndarray
+    mask: np.ndarray | None
     stacks: list
+    edges: list | None = None
 
     @property
     def dilated(self) -> np.ndarray:
@@ -314,6 +336,36 @@ def silhouette_frame(mask: np.ndarray, levels: int, box=None) -> SilhouetteFrame
             D = half(D) * np.float32(0.5)   # level pixels are twice as wide
         stacks.append(gradient_stack(D))
     return SilhouetteFrame(np.asarray(mask, bool), stacks)
+
+
+def edge_distance(grey: np.ndarray) -> np.ndarray:
+    """Unsigned distance (level-0 px) of every pixel to the nearest Canny edge of a grey view,
+    truncated at :data:`EDGE_CUT_PX` (not smoothed: :func:`edge_stacks` smooths it)."""
+    g = np.asarray(grey)
+    if g.dtype != np.uint8:
+        g = np.clip(np.rint(g), 0, 255).astype(np.uint8)
+    E = cv2.Canny(np.ascontiguousarray(g), EDGE_CANNY_LOW, EDGE_CANNY_HIGH)
+    if not E.any():
+        return np.full(g.shape, np.float32(EDGE_CUT_PX))
+    D = cv2.distanceTransform((E == 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.minimum(D, np.float32(EDGE_CUT_PX)).astype(np.float32)
+
+
+def edge_stacks(grey: np.ndarray, levels: int) -> list:
+    """The edge-distance pyramid of a grey view: per level (h, w, 3) float32 ``(E, Ex, Ey)``,
+    ``E`` in level px (blurred and halved like :func:`silhouette_frame`'s field, 0 on the edges)."""
+    D = edge_distance(grey)
+    if SIL_SMOOTH_SIGMA > 0:
+        # the minimum with the unsmoothed distance keeps the field 0 on the edges: a blurred V's
+        # floor (~0.7 px) would ask Gauss-Newton for an unreachable 0 where its gradient vanishes
+        D = np.minimum(cv2.GaussianBlur(D, (SIL_SMOOTH_TAPS, SIL_SMOOTH_TAPS), SIL_SMOOTH_SIGMA,
+                                        borderType=cv2.BORDER_REPLICATE), D)
+    out = []
+    for lev in range(levels):
+        if lev > 0:
+            D = half(D) * np.float32(0.5)
+        out.append(gradient_stack(D))
+    return out
 
 
 # ---------------------------------------------------------------------------
@@ -747,6 +799,20 @@ class CachedRenderer:
         return out
 
 
+def _unit_info(pts: eq.PointSet, T_world_part, T_cam_world, K) -> np.ndarray:
+    """Per point the translational information (trace, as :func:`_trans_info`) its row would carry
+    with a unit image gradient of random direction: ``(f/Z)^2 + |(u, v) - c|^2 / (2 Z^2)``."""
+    part = pts.part
+    p_w = np.einsum("nij,nj->ni", T_world_part[part, :3, :3], pts.p_part) + T_world_part[part, :3, 3]
+    p_c = p_w @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    Z = p_c[:, 2]
+    ok = Z > 1e-3
+    Z, X, Y = Z[ok], p_c[ok, 0], p_c[ok, 1]
+    fx, fy = float(K[0, 0]), float(K[1, 1])
+    du, dv = fx * X / Z, fy * Y / Z
+    return (0.5 * (fx * fx + fy * fy) + 0.5 * (du * du + dv * dv)) / (Z * Z)
+
+
 def _trans_info(ne: eq.NormalEquations) -> float:
     """Weighted mean translational information per equation: sum_j tr(M_j[:3,:3]) / sum of weights."""
     wsum = ne.stats[eq.STAT_WSUM]
@@ -785,17 +851,21 @@ class Anchors:
             comparison, damped by this fraction (see :func:`mvtrack.equations.accumulate`).
         masks: compute the foreground masks even without the silhouette term (key frames).
         renderer: for the outline at the current estimate (:data:`SIL_RERENDER_LEVELS`).
+        edge_weight: > 0 enables the edge term (information of an outline point against the
+            image edges relative to an average flow point; needs no background model).
     """
 
     def __init__(self, cameras, levels: int, n_parts: int, active: np.ndarray, silhouette_weight: float = 0.0,
                  template_weight: float = 0.0, foreground: Sequence[ForegroundModel] | None = None,
-                 template_photometric: float = 0.0, masks: bool = False, renderer=None):
+                 template_photometric: float = 0.0, masks: bool = False, renderer=None,
+                 edge_weight: float = 0.0):
         self.cameras = list(cameras)
         self.levels = levels
         self.P = n_parts
         self.active = np.ascontiguousarray(active)
         self.sil_w = float(silhouette_weight) if foreground is not None else 0.0
         self.tmpl_w = float(template_weight)
+        self.edge_w = float(edge_weight)
         self.tmpl_photo = float(template_photometric)
         self.foreground = list(foreground) if foreground is not None else None
         self.masks_on = foreground is not None and (self.sil_w > 0 or masks)
@@ -806,7 +876,7 @@ class Anchors:
         #: :meth:`mvtrack.keyframes.KeyFrames.find_holes`), or None
         self.holes: list | None = None
         self._register = True
-        self.times = {"silhouette": 0.0, "template": 0.0}
+        self.times = {"silhouette": 0.0, "template": 0.0, "edges": 0.0}
         if silhouette_weight > 0 and foreground is None:
             log.info("track: no background model, the silhouette term is off")
         self.T_cam_world = [c.T_cam_world for c in self.cameras]
@@ -816,6 +886,7 @@ class Anchors:
         self.level_K = [[level_camera(c, lev).K for lev in range(levels)] for c in self.cameras]
         self.ne_sil = eq.NormalEquations(n_parts, 1)
         self.ne_tmpl = eq.NormalEquations(n_parts, 1)
+        self.ne_edge = eq.NormalEquations(n_parts, 1)
         self.frames: list = [None, None]   # [reference, next] per-frame data (SilhouetteFrame lists)
         self.sil_pts: list = []            # per view, per level outline PointSets (this frame)
         self.cov_pts: list = []            # per view, per level CoverageSets (this frame)
@@ -825,7 +896,8 @@ class Anchors:
         self._resid: dict = {}
         self.tmpl_c = [TEMPLATE_ROBUST_K * 10.0] * levels
         self.skip: dict = {}
-        self.last = {"silhouette": TermStats(), "template": TermStats()}
+        self.last = {"silhouette": TermStats(), "template": TermStats(), "edges": TermStats()}
+        self._info_flow = 0.0
 
     @property
     def silhouette_on(self) -> bool:
@@ -836,8 +908,12 @@ class Anchors:
         return self.tmpl_w > 0
 
     @property
+    def edges_on(self) -> bool:
+        return self.edge_w > 0
+
+    @property
     def needs_colour(self) -> bool:
-        return self.masks_on
+        return self.masks_on or self.edges_on
 
     def request_templates(self) -> None:
         """Register the templates again at the next :meth:`begin` (from its reference frame)."""
@@ -846,22 +922,31 @@ class Anchors:
     def take_times(self) -> dict:
         """ms spent in each term since the last call (then reset)."""
         out = {k: 1e3 * v for k, v in self.times.items() if (k == "silhouette" and self.silhouette_on)
-               or (k == "template" and self.template_on)}
+               or (k == "template" and self.template_on) or (k == "edges" and self.edges_on)}
         for k in self.times:
             self.times[k] = 0.0
         return out
 
     # ---- per frame data ------------------------------------------------------------
     def prepare(self, colour_views) -> list | None:
-        """Undistorted BGR views -> per view :class:`SilhouetteFrame` (thread-safe)."""
-        if not self.masks_on:
+        """Undistorted BGR views -> per view :class:`SilhouetteFrame` (thread-safe); its ``mask`` is
+        None without a background model, its ``edges`` None without the edge term."""
+        if not (self.masks_on or self.edges_on):
             return None
         out = []
-        for fg, view in zip(self.foreground, colour_views):
-            if view.ndim == 2:   # a grey view: no colour model
-                view = np.repeat(view[:, :, None], 3, axis=2)
-            mask, box = clean_roi(fg.raw(view), fg.options, SIL_BAND_PX)
-            out.append(silhouette_frame(mask, self.levels if self.silhouette_on else 0, box))
+        for vi, view in enumerate(colour_views):
+            if self.masks_on:
+                fg = self.foreground[vi]
+                cview = np.repeat(view[:, :, None], 3, axis=2) if view.ndim == 2 else view  # grey: no colour model
+                mask, box = clean_roi(fg.raw(cview), fg.options, SIL_BAND_PX)
+                frame = silhouette_frame(mask, self.levels if self.silhouette_on else 0, box)
+            else:
+                frame = SilhouetteFrame(None, [])
+            if self.edges_on:
+                grey = view if view.ndim == 2 else (view[:, :, 0] if view.shape[2] == 1
+                                                    else cv2.cvtColor(view, cv2.COLOR_BGR2GRAY))
+                frame.edges = edge_stacks(grey, self.levels)
+            out.append(frame)
         return out
 
     def load(self, data) -> None:
@@ -924,11 +1009,14 @@ class Anchors:
         self._sil_level = None
         self.sil_pts = []
         self.cov_pts = []
-        if self.silhouette_on and self.next_frame is not None:
+        if (self.silhouette_on or self.edges_on) and self.next_frame is not None:
             for vi, (labels, depth) in enumerate(renders):
                 cam = self.cameras[vi]
                 self.sil_pts.append([outline_points(labels, depth, cam.K, self.T_world_cam[vi], T_ref, self.active,
                                                     2**lev * SIL_STRIDE) for lev in range(self.levels)])
+                if not self.silhouette_on:
+                    self.cov_pts.append([None] * self.levels)
+                    continue
                 mask = self.next_frame[vi].mask
                 self.cov_pts.append([coverage_points(labels, depth, mask, cam.K, self.T_world_cam[vi], T_ref,
                                                      self.active, 2**lev) if COVERAGE_WEIGHT > 0 else None
@@ -942,7 +1030,8 @@ class Anchors:
         for name in self.last:
             self.last[name] = TermStats()
         dt = time.perf_counter() - t0
-        self.times["template" if self.template_on else "silhouette"] += dt
+        self.times["template" if self.template_on else "silhouette" if self.silhouette_on or not self.edges_on
+                   else "edges"] += dt
 
     def gate_flow(self, pts) -> int:
         """Flow points whose reference pixel is background in the reference frame's silhouette get
@@ -981,14 +1070,20 @@ class Anchors:
 
     def add(self, ne: eq.NormalEquations, lev: int, T: np.ndarray, next_images, do_matrix: bool = True) -> None:
         """Add this level's absolute rows at the estimate ``T`` into ``ne`` (after the flow pass)."""
+        self._info_flow = _trans_info(ne)   # the flow's alone (the terms add to M, not to the stats)
         if self.sil_pts:
             t0 = time.perf_counter()
             if lev != self._sil_level:
                 self._sil_level = lev
                 if lev < SIL_RERENDER_LEVELS and self.renderer is not None:
                     self._outline_at(T, lev)
-            self._add_silhouette(ne, lev, T, do_matrix)
-            self.times["silhouette"] += time.perf_counter() - t0
+            if self.silhouette_on:
+                self._add_silhouette(ne, lev, T, do_matrix)
+                self.times["silhouette"] += time.perf_counter() - t0
+                t0 = time.perf_counter()
+            if self.edges_on:
+                self._add_edges(ne, lev, T, do_matrix)
+                self.times["edges"] += time.perf_counter() - t0
         if self.tmpl_pts:
             t0 = time.perf_counter()
             self._add_template(ne, lev, T, next_images, do_matrix)
@@ -1001,7 +1096,7 @@ class Anchors:
             K = self.cameras[vi].K
             self.sil_pts[vi][lev] = outline_points(labels, depth, K, self.T_world_cam[vi], T,
                                                    self.active, 2**lev * SIL_STRIDE)
-            if COVERAGE_WEIGHT > 0:
+            if COVERAGE_WEIGHT > 0 and self.silhouette_on:
                 self.cov_pts[vi][lev] = coverage_points(labels, depth, self.next_frame[vi].mask, K,
                                                         self.T_world_cam[vi], T, self.active, 2**lev)
 
@@ -1033,6 +1128,38 @@ class Anchors:
         ne.M += w * ns.M
         ne.v += w * ns.v
         ne.cost_extra += w * float(ns.stats[eq.STAT_WSSR])
+
+    def _add_edges(self, ne, lev, T, do_matrix):
+        """The edge term (module docstring (c)): the outline points against the edge-distance field."""
+        nd = self.ne_edge
+        nd.reset()
+        frames = self.next_frame
+        unit = []
+        for vi, per in enumerate(self.sil_pts):
+            if vi in self.skip or frames[vi].edges is None:
+                continue
+            pts = per[lev]
+            if pts.n == 0:
+                continue
+            pts.ref[:] = 0.0    # on an image edge (the silhouette term sets its own target)
+            accumulate_outline(nd, pts, T, self.T_cam_world[vi], self.level_K[vi][lev], frames[vi].edges[lev],
+                               EDGE_HUBER_PX, np.inf, self._buf(("e", vi), pts.n), do_matrix)
+            if do_matrix:
+                unit.append(_unit_info(pts, T, self.T_cam_world[vi], self.level_K[vi][lev]))
+        n = int(nd.stats[eq.STAT_VALID])
+        self.last["edges"] = TermStats(n, nd.rms)
+        if not do_matrix or n == 0:
+            return
+        # the information of an outline point *on a unit slope* of the field (most points lie where the
+        # truncated field is flat or at its floor: their mean information would inflate the weight)
+        unit = np.concatenate(unit) if unit else np.zeros(0)
+        info_edge = float(np.mean(unit)) if unit.size else 0.0
+        info_flow = self._info_flow
+        ratio = info_flow / info_edge if info_flow > 0 and info_edge > 0 else FALLBACK_INFO_RATIO
+        w = self.edge_w * ratio
+        ne.M += w * nd.M
+        ne.v += w * nd.v
+        ne.cost_extra += w * float(nd.stats[eq.STAT_WSSR])
 
     def _add_template(self, ne, lev, T, next_images, do_matrix):
         nt = self.ne_tmpl
@@ -1072,12 +1199,15 @@ class Anchors:
     def final_stats(self, T: np.ndarray, next_images) -> dict:
         """Residuals of the terms at the final pose (level 0) for the frame's report."""
         dummy = eq.NormalEquations(self.P, 1)
-        if self.sil_pts:
+        if self.sil_pts and self.silhouette_on:
             self._add_silhouette(dummy, 0, T, False)
+        if self.sil_pts and self.edges_on:
+            self._add_edges(dummy, 0, T, False)
         if self.tmpl_pts:
             self._add_template(dummy, 0, T, next_images, False)
         return {k: v.extra() for k, v in self.last.items()
-                if (k == "silhouette" and self.sil_pts) or (k == "template" and self.tmpl_pts)}
+                if (k == "silhouette" and self.sil_pts and self.silhouette_on)
+                or (k == "edges" and self.sil_pts and self.edges_on) or (k == "template" and self.tmpl_pts)}
 
 
 def _sample_level(img: np.ndarray, pts: eq.PointSet, K0, K_lev, T_world_part, T_cam_world) -> np.ndarray:

@@ -89,6 +89,7 @@ def configurations(defaults=None) -> dict:
         "+silhouette": replace(off, silhouette=True),
         "+template": replace(off, template=True),
         "+refit": replace(off, refit=True),
+        "+edges": replace(off, edges=True),
         "defaults": d,
         NO_CLIP: d,
     }

@@ -131,6 +131,10 @@ class TrackOptions:
         template_weight: weight of a template point relative to a flow point.
         refit: key-frame re-fits (:mod:`mvtrack.keyframes`) when the silhouettes
             degrade or a frame is not ok; a successful re-fit recovers a lost track.
+        edges: the edge term (the model's outline against the image's Canny edges; needs no
+            background model).
+        edge_weight: information of one outline point against the edges relative to an
+            average flow point of the same iteration.
     """
 
     iterations: int = 3
@@ -156,6 +160,8 @@ class TrackOptions:
     template: bool = False
     template_weight: float = 0.5
     refit: bool = True
+    edges: bool = False
+    edge_weight: float = 1.0
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -164,7 +170,7 @@ class TrackOptions:
             raise InputError(f"levels: expected at least 1, got {self.levels}")
         if self.robust not in eq.ROBUST_KINDS:
             raise InputError(f"robust: expected one of {', '.join(eq.ROBUST_KINDS)}, got {self.robust!r}")
-        for name in ("silhouette_weight", "template_weight"):
+        for name in ("silhouette_weight", "template_weight", "edge_weight"):
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name}: expected a non-negative weight, got {getattr(self, name)}")
 
@@ -342,7 +348,7 @@ class Tracker:
         self.stale: set[int] = set()
         #: the absolute terms (issue 10), None when all are off
         self.anchors = None
-        if options.silhouette or options.template or options.refit:
+        if options.silhouette or options.template or options.refit or options.edges:
             from .anchors import Anchors, CachedRenderer, foreground_models
 
             fg = foreground_models(backgrounds, self.undistort) if backgrounds is not None else None
@@ -350,7 +356,8 @@ class Tracker:
             self.anchors = Anchors(self.cameras, self.levels, len(body.parts), self.cols.active,
                                    options.silhouette_weight if options.silhouette else 0.0,
                                    options.template_weight if options.template else 0.0, fg,
-                                   masks=options.refit, renderer=self.renderer)
+                                   masks=options.refit, renderer=self.renderer,
+                                   edge_weight=options.edge_weight if options.edges else 0.0)
         #: the key-frame policy (silhouette checks, re-fits, template refreshes); set by track()
         self.keyframes = None
 

@@ -130,6 +130,11 @@ def _warm_up(body, cameras, T, backend: str) -> None:
               help="Template term: each part's appearance at the last trusted key frame [default: see README].")
 @click.option("--template-weight", type=click.FloatRange(min=0.0, max=1e6), default=None,
               help="Weight of a template point relative to a flow point.")
+@click.option("--edges/--no-edges", default=None,
+              help="Edge term: the model's outline against the image edges of each view (Canny; no "
+                   "background needed) [default: off].")
+@click.option("--edge-weight", type=click.FloatRange(min=0.0, max=1e6), default=None,
+              help="Information of an outline point against the edges relative to an average flow point.")
 @click.option("--refit/--no-refit", default=None,
               help="Key-frame re-fits (fit-init from the current estimate) when the silhouettes degrade "
                    "or a frame is not ok; a successful re-fit recovers a lost track [default: see README].")
@@ -143,7 +148,7 @@ def _warm_up(body, cameras, T, backend: str) -> None:
                    "rest (same result as an uninterrupted run with the same options).")
 def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, frames, iterations, levels,
               robust, predict, joint_limits, visibility, silhouette, silhouette_weight, template, template_weight,
-              refit, background, backend, resume):
+              edges, edge_weight, refit, background, backend, resume):
     """Track the body through the VIDEO(s) of the RIG from an initial pose.
 
     VIDEO is one quad video (layout quad) or one video per camera in rig order
@@ -180,7 +185,8 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
     changes = {k: v for k, v in dict(iterations=iterations, levels=levels, robust=robust, predict=predict,
                                       joint_limits=joint_limits, visibility=visibility, silhouette=silhouette,
                                       silhouette_weight=silhouette_weight, template=template,
-                                      template_weight=template_weight, refit=refit).items() if v is not None}
+                                      template_weight=template_weight, edges=edges, edge_weight=edge_weight,
+                                      refit=refit).items() if v is not None}
     opts = replace(opts, **changes)
     if not (opts.silhouette or opts.refit):
         if bg_job is not None:   # not needed after all: stop its decoding, drop its result
