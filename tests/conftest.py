@@ -10,6 +10,21 @@ from mvtrack.camera import Camera, look_at
 from mvtrack.rig import Layout, Rig
 
 
+def fd_jacobian(body, pose, resid, n, eps=1e-6):
+    """(R, n) central finite differences of ``resid(T_world_part)`` over the pose increments
+    (mvtrack.kinematics.apply_increment) at ``pose``."""
+    from mvtrack.kinematics import apply_increment, forward_kinematics
+
+    J = []
+    for k in range(n):
+        d = np.zeros(n)
+        d[k] = eps
+        rp = resid(forward_kinematics(body, apply_increment(body, pose, d)))
+        rm = resid(forward_kinematics(body, apply_increment(body, pose, -d)))
+        J.append((rp - rm) / (2 * eps))
+    return np.array(J).T
+
+
 @pytest.fixture(scope="session")
 def body():
     return load_default_body()

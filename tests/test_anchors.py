@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import fd_jacobian as _fd_jacobian
 from conftest import ring_cameras
 
 from mvtrack import anchors as A
@@ -32,17 +33,6 @@ def _render(body, cams, T):
     from mvtrack.render import Renderer
 
     return Renderer(body, cams, backend="numba").render_all(T)
-
-
-def _fd_jacobian(body, pose, resid, n, eps=1e-6):
-    J = []
-    for k in range(n):
-        d = np.zeros(n)
-        d[k] = eps
-        rp = resid(forward_kinematics(body, apply_increment(body, pose, d)))
-        rm = resid(forward_kinematics(body, apply_increment(body, pose, -d)))
-        J.append((rp - rm) / (2 * eps))
-    return np.array(J).T
 
 
 def _disc_frame(cam, centre, radius, levels=1):

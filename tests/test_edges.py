@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+from conftest import fd_jacobian as _fd_jacobian
 from conftest import ring_cameras
 from tracking_scenes import textured_views
 
@@ -45,17 +46,6 @@ def test_edge_distance_field_is_the_analytic_distance_up_to_the_cut():
     # no edge at all: flat at the cut
     flat = A.edge_stacks(np.full((240, 320), 90, np.uint8), 1)[0]
     assert np.all(flat[:, :, 0] == np.float32(A.EDGE_CUT_PX)) and not flat[:, :, 1:].any()
-
-
-def _fd_jacobian(body, pose, resid, n, eps=1e-6):
-    J = []
-    for k in range(n):
-        d = np.zeros(n)
-        d[k] = eps
-        rp = resid(forward_kinematics(body, apply_increment(body, pose, d)))
-        rm = resid(forward_kinematics(body, apply_increment(body, pose, -d)))
-        J.append((rp - rm) / (2 * eps))
-    return np.array(J).T
 
 
 def _project(T, pts, cam):
