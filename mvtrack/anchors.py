@@ -54,7 +54,7 @@ from numba import njit
 
 from . import equations as eq
 from .imageops import gradient_stack, half
-from .silhouette import Background, SilhouetteOptions, clean_mask
+from .silhouette import Background, SilhouetteOptions
 
 log = logging.getLogger(__name__)
 
