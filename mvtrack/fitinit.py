@@ -63,7 +63,7 @@ from .body import Body
 from .camera import Camera
 from .errors import TrackingError
 from .imageops import level_camera
-from .kinematics import Pose, apply_increment, forward_kinematics
+from .kinematics import Pose, apply_increment, forward_kinematics, place_part
 from .rotations import exp_so3, rot_y, rot_z
 from .silhouette import iou, signed_distance
 
@@ -1148,19 +1148,11 @@ def _fk_from(body: Body, pose: Pose, ref_pose: Pose, ref_T: np.ndarray) -> np.nd
     if not dirty.any():
         return T
     par = body.parent_index
-    off = body.joint_offsets
     for j in range(int(np.argmax(dirty)), len(body.parts)):
         if par[j] >= 0 and dirty[par[j]]:
             dirty[j] = True
-        if not dirty[j]:
-            continue
-        if par[j] < 0:
-            T[j, :3, :3] = pose.R_local[j]
-            T[j, :3, 3] = pose.t_root
-        else:
-            Tp = T[par[j]]
-            T[j, :3, :3] = Tp[:3, :3] @ pose.R_local[j]
-            T[j, :3, 3] = Tp[:3, :3] @ off[j] + Tp[:3, 3]
+        if dirty[j]:
+            place_part(body, pose, T, j)
     return T
 
 
@@ -1425,7 +1417,6 @@ class _Fitter:
         """
         lcams = [lv.camera for lv in lviews]
         renderer = _make_renderer(self.body, lcams, self.cull_back)
-        lay = self.body.layout
 
         opt = self.options
         limit_w = SEARCH_LIMIT_PX_PER_RAD2 / 4.0**level if opt.joint_limit_weight > 0 and opt.joint_prior > 0 \

@@ -45,17 +45,22 @@ def forward_kinematics(body: Body, pose: Pose) -> np.ndarray:
     P = len(body.parts)
     T = np.zeros((P, 4, 4))
     T[:, 3, 3] = 1.0
-    par = body.parent_index
-    off = body.joint_offsets
     for j in range(P):
-        if par[j] < 0:
-            T[j, :3, :3] = pose.R_local[j]
-            T[j, :3, 3] = pose.t_root
-        else:
-            Tp = T[par[j]]
-            T[j, :3, :3] = Tp[:3, :3] @ pose.R_local[j]
-            T[j, :3, 3] = Tp[:3, :3] @ off[j] + Tp[:3, 3]
+        place_part(body, pose, T, j)
     return T
+
+
+def place_part(body: Body, pose: Pose, T: np.ndarray, j: int) -> None:
+    """Set ``T[j]`` (4, 4) ``T_world_part`` of part ``j`` from its parent's ``T`` (already placed) and
+    ``pose`` (the one step of :func:`forward_kinematics`, shared with partial recomputations)."""
+    p = body.parent_index[j]
+    if p < 0:
+        T[j, :3, :3] = pose.R_local[j]
+        T[j, :3, 3] = pose.t_root
+    else:
+        Tp = T[p]
+        T[j, :3, :3] = Tp[:3, :3] @ pose.R_local[j]
+        T[j, :3, 3] = Tp[:3, :3] @ body.joint_offsets[j] + Tp[:3, 3]
 
 
 def pose_from_world(body: Body, T_world_part: np.ndarray) -> Pose:
