@@ -127,7 +127,8 @@ EDGE_HUBER_PX = 1.0
 
 @njit(cache=True, fastmath=True, nogil=True)
 def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, out):
-    """Foreground decision per pixel (the colour model of :func:`mvtrack.silhouette.distortion_score`)."""
+    """Foreground score per pixel, > 1 is foreground (the colour model of
+    :func:`mvtrack.silhouette.distortion_score` before its median)."""
     H, W = out.shape
     for v in range(H):
         for u in range(W):
@@ -146,30 +147,14 @@ def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, out):
             s = cd if cd > db else db
             if alpha < shadow_min and -db > s:
                 s = -db
-            out[v, u] = 1 if s > thr[v, u] else 0
-
-
-@njit(cache=True, fastmath=True, nogil=True)
-def _majority3(src, out):
-    """3x3 majority of a 0/1 image (replicated border): equals a 3x3 median of the score > 1."""
-    H, W = src.shape
-    for v in range(H):
-        vm = v - 1 if v > 0 else 0
-        vp = v + 1 if v < H - 1 else H - 1
-        for u in range(W):
-            um = u - 1 if u > 0 else 0
-            up = u + 1 if u < W - 1 else W - 1
-            n = (src[vm, um] + src[vm, u] + src[vm, up] + src[v, um] + src[v, u] + src[v, up]
-                 + src[vp, um] + src[vp, u] + src[vp, up])
-            out[v, u] = 1 if n >= 5 else 0
+            out[v, u] = s / thr[v, u]
 
 
 class ForegroundModel:
     """Per-view background model, precomputed for :meth:`mask` (thread-safe, read-only).
 
     The decision equals :func:`mvtrack.silhouette.foreground_mask` (same colour
-    model, threshold and morphology; the 3x3 median of the score is a 3x3
-    majority of its decision, which is the same thing).
+    model, threshold, median, halo suppression and morphology; the score in numba).
     """
 
     def __init__(self, background: Background, options: SilhouetteOptions = SilhouetteOptions()):
@@ -186,8 +171,10 @@ class ForegroundModel:
         self.shape = B.shape[:2]
 
     def raw(self, view: np.ndarray) -> np.ndarray:
-        """(H, W, 3) uint8 BGR -> (H, W) uint8 0/1 decision after the 3x3 median."""
-        from .silhouette import RAYLEIGH_MEDIAN, colour_distortion
+        """(H, W, 3) uint8 BGR -> (H, W) uint8 0/1 decision before morphology (that of
+        :func:`mvtrack.silhouette.raw_foreground`: the score's 3x3 median, the halo next to the
+        boundary dropped)."""
+        from .silhouette import RAYLEIGH_MEDIAN, colour_distortion, suppress_halo
 
         opt = self.options
         thr = self.thr
@@ -195,14 +182,12 @@ class ForegroundModel:
             _, cd = colour_distortion(view, self.mean)
             s = max(1.0, float(np.median(cd)) / RAYLEIGH_MEDIAN)
             thr = np.full(self.shape, max(opt.threshold * s, opt.min_difference), np.float32)
-        dec = np.empty(self.shape, np.uint8)
+        score = np.empty(self.shape, np.float32)
         _score_kernel(np.ascontiguousarray(view), self.mean, self.bb, self.bnorm, thr,
-                      np.float32(opt.shadow_min_brightness), dec)
+                      np.float32(opt.shadow_min_brightness), score)
         if opt.median_px >= 3:
-            out = np.empty_like(dec)
-            _majority3(dec, out)
-            dec = out
-        return dec
+            score = cv2.medianBlur(score, 3 if opt.median_px < 5 else 5)
+        return suppress_halo(score, opt).view(np.uint8)
 
     def mask(self, view: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 BGR -> (H, W) bool foreground silhouette (cleaned in the subject's box)."""

@@ -170,7 +170,12 @@ def raw_foreground(frame: np.ndarray, background: Background,
     subsampled chroma) and blur leave next to a contrasty subject is a weak
     copy of its neighbour's difference, not foreground of its own.
     """
-    score = distortion_score(frame, background, options)
+    return suppress_halo(distortion_score(frame, background, options), options)
+
+
+def suppress_halo(score: np.ndarray, options: SilhouetteOptions = SilhouetteOptions()) -> np.ndarray:
+    """(H, W) float32 score (> 1 foreground) -> (H, W) bool decision, the pixels within two of its
+    boundary below ``options.edge_fraction`` of the strongest score around them (5x5) dropped."""
     fg = score > 1.0
     if options.edge_fraction > 0 and fg.any():
         k = np.ones((5, 5), np.uint8)

@@ -12,7 +12,8 @@ from mvtrack import anchors as A
 from mvtrack import equations as eq
 from mvtrack.imageops import bilinear
 from mvtrack.kinematics import apply_increment, forward_kinematics, pose_from_world, rest_pose
-from mvtrack.silhouette import Background, SilhouetteOptions, clean_mask, foreground_mask, iou, signed_distance
+from mvtrack.silhouette import (Background, SilhouetteOptions, clean_mask, foreground_mask, iou, raw_foreground,
+                                signed_distance)
 
 
 def _pose(body, rng, scale=0.2):
@@ -198,6 +199,28 @@ def test_fast_foreground_equals_the_silhouette_module(rng):
     specks[10:12, 10:12] = 1                              # only blobs too small to keep
     m1, box = A.clean_roi(specks)
     assert box is None and not m1.any() and not clean_mask(specks).any()
+
+
+def test_fast_foreground_drops_the_halo_of_lossy_video(rng):
+    """The halo that lossy video leaves beside a contrasty subject (a weak copy of its difference, as
+    subsampled chroma and ringing make it) is not foreground, in the fast path as in the reference."""
+    import cv2
+
+    model, view, truth = _noisy_scene(rng)
+    k = np.ones((5, 5), np.uint8)
+    ring = (cv2.dilate(truth.astype(np.uint8), k) > 0) & ~truth     # 2 px around the subject
+    bgc = model.mean[ring]
+    view = view.copy()
+    view[ring] = np.clip(bgc + 0.2 * (np.array([40, 160, 90], np.float32) - bgc), 0, 255).astype(np.uint8)
+    fm = A.ForegroundModel(model)
+    raw = fm.raw(view).astype(bool)
+    ref = raw_foreground(view, model)
+    assert np.array_equal(raw, ref)
+    no_halo = A.ForegroundModel(model, SilhouetteOptions(edge_fraction=0.0)).raw(view).astype(bool)
+    assert np.count_nonzero(no_halo & ring) > 0.5 * ring.sum()     # the halo is strong enough to count
+    assert np.count_nonzero(raw & ring) < 0.2 * ring.sum()         # ... and suppressed
+    assert iou(fm.mask(view), truth) > 0.95
+
 
 
 def test_distance_field_pyramid(rng):

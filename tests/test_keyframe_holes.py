@@ -91,7 +91,8 @@ def test_the_first_frame_background_sees_a_limb_leave_the_subjects_place(body, r
     views1 = _paint(tr.renderer.render_all(forward_kinematics(body, moved)), room)
     masks1 = [d.mask for d in tr.anchors.prepare(views1)]
     iou_moved, iou_rest = np.nanmean(kf.ious(moved, masks1)), np.nanmean(kf.ious(pose, masks1))
-    assert iou_moved > 0.95 and iou_moved > iou_rest + 0.02, (iou_moved, iou_rest)
+    # (the arm is a small part of the silhouettes: compared as what each pose leaves unexplained)
+    assert iou_moved > 0.95 and 1.0 - iou_rest > 10.0 * (1.0 - iou_moved), (iou_moved, iou_rest)
 
 
 def test_no_holes_with_a_clean_background(body, rng):
