@@ -362,6 +362,27 @@ def format_table(rows: list[tuple[str, str, dict]]) -> str:
     return "\n".join(lines)
 
 
+def select_scenarios(spec: str, long_frames: int | None = None, codec: str | None = None) -> list[Scenario]:
+    """``fast``, ``long`` or scenario names, comma-separated -> the scenarios; with ``codec``, each
+    recorded with that codec instead (named ``<name>_<codec>``)."""
+    chosen = []
+    for tok in spec.split(","):
+        tok = tok.strip()
+        if tok == "fast":
+            chosen += list(FAST)
+        elif tok == "long":
+            chosen.append(replace(LONG, frames=long_frames or LONG.frames))
+        else:
+            found = [s for s in FAST + (LONG,) if s.name == tok]
+            if not found:
+                raise SystemExit(f"unknown scenario {tok!r}: use fast, long or one of "
+                                 f"{', '.join(s.name for s in FAST + (LONG,))}")
+            chosen += found
+    if codec:
+        chosen = [replace(s, name=f"{s.name}_{codec}", codec=codec) for s in chosen]
+    return chosen
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mvtrack.harness", description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="docs/drift.png", help="PNG to write")
@@ -370,6 +391,8 @@ def main(argv=None) -> int:
     ap.add_argument("--configs", default=None, help="comma-separated configuration names (default: all)")
     ap.add_argument("--long-frames", type=int, default=LONG.frames, help="frames of the long sequence")
     ap.add_argument("--frames", type=int, default=None, help="track at most this many frames of each")
+    ap.add_argument("--codec", default=None, help="simulate the recordings with this codec instead (mjpg, mp4v, "
+                    "...: lossy video; named <scenario>_<codec>)")
     ap.add_argument("--json", default=None, help="also write the summaries as JSON here")
     ap.add_argument("--curves", default=None, help="also write the per-frame errors (.npz) here")
     ap.add_argument("--replot", default=None, help="only re-plot the curves of earlier --curves files (comma-"
@@ -387,14 +410,7 @@ def main(argv=None) -> int:
             with open(args.json, "w") as f:
                 json.dump([{"recording": a, "configuration": b, **c} for a, b, c in rows], f, indent=1)
         return 0
-    chosen = []
-    for tok in args.scenarios.split(","):
-        if tok == "fast":
-            chosen += list(FAST)
-        elif tok == "long":
-            chosen.append(replace(LONG, frames=args.long_frames))
-        else:
-            chosen += [s for s in FAST + (LONG,) if s.name == tok]
+    chosen = select_scenarios(args.scenarios, args.long_frames, args.codec)
     cfgs = configurations()
     if args.configs:
         want = [c.strip() for c in args.configs.split(",")]

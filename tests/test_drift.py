@@ -125,3 +125,16 @@ def test_harness_curves_merge_by_recording(tmp_path):
         ("punch60", "paper", 10.0), ("punch60", "defaults", 40.0), ("punch60", H.NO_CLIP, 41.0),
         ("kick60", "paper", 20.0)]
     assert H.background_of(H.NO_CLIP) == "median" and H.background_of("defaults") == "clip"
+
+
+def test_harness_scenario_selection_and_codec_variants():
+    names = [s.name for s in H.select_scenarios("fast")]
+    assert names == [s.name for s in H.FAST]
+    long = H.select_scenarios("long", long_frames=500)
+    assert [(s.name, s.frames) for s in long] == [("long3000", 500)]
+    lossy = H.select_scenarios("punch60,kick60", codec="mjpg")
+    assert [(s.name, s.motion, s.fps, s.codec) for s in lossy] == [("punch60_mjpg", "punch", 60.0, "mjpg"),
+                                                                  ("kick60_mjpg", "kick", 60.0, "mjpg")]
+    assert lossy[0].sim_options().codec == "mjpg"
+    with pytest.raises(SystemExit, match="unknown scenario 'punch'"):
+        H.select_scenarios("punch")
