@@ -178,6 +178,7 @@ class Recording:
     init_T: np.ndarray
     backgrounds: dict = field(default_factory=dict)
     first_frame: int = 0      # frame index of frames[0] (the truth's numbering)
+    lossless: bool = True     # the video's codec (mvtrack track sets TrackOptions.lossy_video from it)
 
 
 def load_recording(folder: str, max_frames: int | None = None) -> Recording:
@@ -189,10 +190,11 @@ def load_recording(folder: str, max_frames: int | None = None) -> Recording:
     rig = load_rig(os.path.join(folder, "rig.yaml"))
     body = load_body(os.path.join(folder, "body.yaml"))
     with open_video(rig, [os.path.join(folder, "video.avi")], max_frames=max_frames) as src:
+        lossless = src.lossless
         frames = list(src)
     truth = list(PoseReader(os.path.join(folder, "truth.jsonl")))[: len(frames)]
     init = next(iter(PoseReader(os.path.join(folder, "init.jsonl"))))
-    return Recording(folder, rig, body, frames, truth, init.T_array(body))
+    return Recording(folder, rig, body, frames, truth, init.T_array(body), lossless=lossless)
 
 
 def backgrounds(rec: Recording, kind: str = "clip"):
@@ -250,6 +252,7 @@ def run(rec: Recording, options, name: str = "", background: str = "clip", frame
     from .tracker import track
 
     vid = rec.frames if frames is None else rec.frames[:frames]
+    options = replace(options, lossy_video=not rec.lossless)   # as mvtrack track does
     bgs = backgrounds(rec, background) if (options.silhouette or options.refit) else None
     sink = _ListSink()
     # as mvtrack track: the background models are checked against the first frame and its given pose

@@ -135,6 +135,11 @@ class TrackOptions:
             background model).
         edge_weight: information of one outline point against the edges relative to an
             average flow point of the same iteration.
+        lossy_video: the video is lossy (the default: real video is compressed): the foreground
+            masks drop the halo that subsampled chroma and ringing leave beside the subject's
+            outline (:func:`mvtrack.silhouette.suppress_halo`); on lossless video that step only
+            thins motion-blurred limbs. ``mvtrack track`` sets it from the video's codec
+            (:attr:`mvtrack.video.VideoSource.lossless`).
     """
 
     iterations: int = 3
@@ -162,6 +167,7 @@ class TrackOptions:
     refit: bool = True
     edges: bool = False
     edge_weight: float = 1.0
+    lossy_video: bool = True
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -351,7 +357,10 @@ class Tracker:
         if options.silhouette or options.template or options.refit or options.edges:
             from .anchors import Anchors, CachedRenderer, foreground_models
 
-            fg = foreground_models(backgrounds, self.undistort) if backgrounds is not None else None
+            from .silhouette import SilhouetteOptions
+
+            sil = SilhouetteOptions() if options.lossy_video else SilhouetteOptions(edge_fraction=0.0)
+            fg = foreground_models(backgrounds, self.undistort, sil) if backgrounds is not None else None
             self.renderer = CachedRenderer(self.renderer)  # renders at one pose are shared by the terms
             self.anchors = Anchors(self.cameras, self.levels, len(body.parts), self.cols.active,
                                    options.silhouette_weight if options.silhouette else 0.0,

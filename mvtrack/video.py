@@ -54,6 +54,10 @@ CODECS = {
 }
 #: Codecs that reproduce BGR uint8 frames bit-exactly.
 LOSSLESS_CODECS = ("ffv1", "hfyu", "mpng")
+#: FourCCs of lossless video as containers give them (case-insensitive): FFV1, HuffYUV, PNG per
+#: frame, uncompressed. Anything else is taken as lossy (:attr:`VideoSource.lossless`).
+LOSSLESS_FOURCCS = ("ffv1", "hfyu", "ffvh", "mpng", "png", "png ", "rgba", "bgra", "bgr", "rgb", "raw",
+                    "i420", "iyuv", "yv12", "y800", "dib")
 DEFAULT_CODEC = "ffv1"
 #: Relative fps difference between a video and its rig that is logged.
 FPS_WARN_REL = 1e-3
@@ -96,6 +100,9 @@ class _Input:
         self.n_frames: int | None = int(round(n)) if np.isfinite(n) and n >= 0 else None
         fps = cap.get(cv2.CAP_PROP_FPS)
         self.fps: float | None = float(fps) if np.isfinite(fps) and fps > 0 else None
+        code = int(cap.get(cv2.CAP_PROP_FOURCC)) if np.isfinite(cap.get(cv2.CAP_PROP_FOURCC)) else 0
+        #: the codec's FourCC as the container gives it ('' when unknown)
+        self.fourcc = "".join(chr((code >> (8 * k)) & 0xFF) for k in range(4)).strip("\0 ") if code > 0 else ""
         if self.n_frames == 0:
             self.release()
             raise VideoError(f"{path}: video is empty (no frames)")
@@ -220,6 +227,11 @@ class VideoSource:
         if self.max_frames is not None:
             n = self.max_frames if n is None else min(n, self.max_frames)
         self.n_frames = n
+
+    @property
+    def lossless(self) -> bool:
+        """Whether every file's codec is lossless (:data:`LOSSLESS_FOURCCS`); an unknown one counts as lossy."""
+        return bool(self._inputs) and all(inp.fourcc.lower() in LOSSLESS_FOURCCS for inp in self._inputs)
 
     def _expected_size(self, cam_index: int | None) -> tuple[int, int]:
         if cam_index is None:  # quad

@@ -309,3 +309,24 @@ def test_weights_must_be_non_negative(bad):
         TrackOptions(silhouette_weight=bad)
     with pytest.raises(InputError, match="weight"):
         TrackOptions(template_weight=bad)
+
+
+def test_the_trackers_masks_drop_the_halo_on_lossy_video_only(body, rng):
+    """TrackOptions.lossy_video (mvtrack track: from the video's codec) chooses the halo step."""
+    from mvtrack.tracker import Tracker, TrackOptions
+
+    cams = ring_cameras(2)
+    bg = Background(np.full((240, 320, 3), 120, np.float32), np.full((240, 320), 2.0, np.float32))
+    lossy = Tracker(body, cams, TrackOptions(), backgrounds=[bg, bg])
+    lossless = Tracker(body, cams, TrackOptions(lossy_video=False), backgrounds=[bg, bg])
+    assert [f.options.edge_fraction for f in lossy.anchors.foreground] == [SilhouetteOptions().edge_fraction] * 2
+    assert [f.options.edge_fraction for f in lossless.anchors.foreground] == [0.0, 0.0]
+    view = np.full((240, 320, 3), 120, np.uint8)
+    view[100:140, 100:200] = (20, 230, 40)
+    view[98:100, 100:200] = view[140:142, 100:200] = (100, 140, 110)   # a weak copy beside it
+    truth = np.zeros((240, 320), bool)
+    truth[100:140, 100:200] = True
+    m_lossy = lossy.anchors.foreground[0].mask(view)
+    m_lossless = lossless.anchors.foreground[0].mask(view)
+    assert iou(m_lossy, truth) > 0.97 and np.count_nonzero(m_lossy & ~truth) < 40
+    assert np.count_nonzero(m_lossless & ~truth) >= 300

@@ -242,6 +242,8 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
             return
         log.info("%s: resuming after frame %d (%d frames kept)", output, state.frame, state.n_written)
         init_T, start = state.T, state.frame
+    # the foreground masks of lossy video drop the halo beside the outline (TrackOptions.lossy_video)
+    opts = replace(opts, lossy_video=not video.lossless)
     bar = None
     if progress_enabled():
         from tqdm import tqdm
