@@ -347,8 +347,9 @@ def _process_tables(report, body, Ts, views4) -> None:
                 sp = startup_split(err)
                 split_rows.append([codec, name, wall, sp.get("total", "")]
                                   + [sp.get(key, "") for key, _ in STARTUP_PARTS])
-            for label, extra in (("1 iteration, 3 levels", ["--iterations", "1"]), ("defaults", []),
-                                 ("defaults, --no-refit", ["--no-refit"])):
+            for label, extra in (("1 iteration, 3 levels", ["--iterations", "1"]),
+                                 ("1 iteration, 3 levels, --no-refit", ["--iterations", "1", "--no-refit"]),
+                                 ("defaults", []), ("defaults, --no-refit", ["--no-refit"])):
                 res = {name: [] for name, _ in trees}
                 for _ in range(REPEATS):
                     for name, tree in trees:
