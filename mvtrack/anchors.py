@@ -1214,8 +1214,13 @@ def _sample_level(img: np.ndarray, pts: eq.PointSet, K0, K_lev, T_world_part, T_
 
 
 def foreground_models(backgrounds: Sequence[Background], undistorters=None,
-                      options: SilhouetteOptions = SilhouetteOptions()) -> list[ForegroundModel]:
-    """Per view :class:`ForegroundModel` of backgrounds as recorded (undistorted like the tracker's views)."""
+                      options: SilhouetteOptions | Sequence[SilhouetteOptions] = SilhouetteOptions()
+                      ) -> list[ForegroundModel]:
+    """Per view :class:`ForegroundModel` of backgrounds as recorded (undistorted like the tracker's views);
+    ``options``: one for all views, or one per view."""
+    per_view = list(options) if not isinstance(options, SilhouetteOptions) else [options] * len(backgrounds)
+    if len(per_view) != len(backgrounds):
+        raise ValueError(f"options: expected one per view ({len(backgrounds)}), got {len(per_view)}")
     out = []
     for i, bg in enumerate(backgrounds):
         if undistorters is not None and not undistorters[i].identity:
@@ -1223,7 +1228,7 @@ def foreground_models(backgrounds: Sequence[Background], undistorters=None,
             mean = und(np.ascontiguousarray(bg.mean, np.float32))
             sigma = None if bg.sigma is None else und(np.ascontiguousarray(bg.sigma, np.float32))
             bg = Background(mean, sigma)
-        out.append(ForegroundModel(bg, options))
+        out.append(ForegroundModel(bg, per_view[i]))
     return out
 
 

@@ -136,9 +136,9 @@ class TrackOptions:
         edge_weight: information of one outline point against the edges relative to an
             average flow point of the same iteration.
         lossy_video: the video is lossy (the default: real video is compressed): the foreground
-            masks drop the halo that subsampled chroma and ringing leave beside the subject's
-            outline (:func:`mvtrack.silhouette.suppress_halo`); on lossless video that step only
-            thins motion-blurred limbs. ``mvtrack track`` sets it from the video's codec
+            masks of its colour views drop the halo that subsampled chroma and ringing leave beside
+            the subject's outline (:func:`mvtrack.silhouette.suppress_halo`); on lossless or grey
+            video that step only thins motion-blurred limbs and texture next to strong contrast. ``mvtrack track`` sets it from the video's codec
             (:attr:`mvtrack.video.VideoSource.lossless`).
     """
 
@@ -205,6 +205,21 @@ class FrameResult:
                 "flags": list(self.flags),
                 "timings": {k: round(v, 3) for k, v in self.timings.items()},
                 **({"terms": self.terms} if self.terms else {})}
+
+
+#: A background whose channels differ by at most this (grey levels) at 99 % of its pixels is grey (a
+#: monochrome camera's video, stored as colour: JPEG's colour conversion leaves 2 levels; a colour
+#: camera's noise alone more).
+GREY_SPREAD = 4.0
+
+
+def _has_colour(background) -> bool:
+    """Whether a background model has colour (a grey video's views have equal channels)."""
+    m = np.asarray(background.mean, np.float32)
+    if m.ndim != 3 or m.shape[2] != 3:
+        return False
+    spread = np.maximum(np.abs(m[..., 0] - m[..., 1]), np.abs(m[..., 1] - m[..., 2]))[::2, ::2]
+    return float(np.percentile(spread, 99)) > GREY_SPREAD
 
 
 # ---------------------------------------------------------------------------
@@ -359,8 +374,10 @@ class Tracker:
 
             from .silhouette import SilhouetteOptions
 
-            sil = SilhouetteOptions() if options.lossy_video else SilhouetteOptions(edge_fraction=0.0)
-            fg = foreground_models(backgrounds, self.undistort, sil) if backgrounds is not None else None
+            # the halo of lossy colour video (a grey view has no chroma to bleed)
+            fg = None if backgrounds is None else foreground_models(
+                backgrounds, self.undistort, [SilhouetteOptions() if options.lossy_video and _has_colour(b)
+                                              else SilhouetteOptions(edge_fraction=0.0) for b in backgrounds])
             self.renderer = CachedRenderer(self.renderer)  # renders at one pose are shared by the terms
             self.anchors = Anchors(self.cameras, self.levels, len(body.parts), self.cols.active,
                                    options.silhouette_weight if options.silhouette else 0.0,

@@ -312,18 +312,26 @@ def test_weights_must_be_non_negative(bad):
 
 
 def test_the_trackers_masks_drop_the_halo_on_lossy_video_only(body, rng):
-    """TrackOptions.lossy_video (mvtrack track: from the video's codec) chooses the halo step."""
+    """TrackOptions.lossy_video (mvtrack track: from the video's codec) chooses the halo step, for
+    colour views (a grey view has no chroma to bleed)."""
     from mvtrack.tracker import Tracker, TrackOptions
 
     cams = ring_cameras(2)
-    bg = Background(np.full((240, 320, 3), 120, np.float32), np.full((240, 320), 2.0, np.float32))
-    lossy = Tracker(body, cams, TrackOptions(), backgrounds=[bg, bg])
+    colour = np.array([120, 100, 140], np.float32)
+    bg = Background(np.tile(colour, (240, 320, 1)), np.full((240, 320), 2.0, np.float32))
+    grey = Background(np.full((240, 320, 3), 120, np.float32), np.full((240, 320), 2.0, np.float32))
+    lossy = Tracker(body, cams, TrackOptions(), backgrounds=[bg, grey])
     lossless = Tracker(body, cams, TrackOptions(lossy_video=False), backgrounds=[bg, bg])
-    assert [f.options.edge_fraction for f in lossy.anchors.foreground] == [SilhouetteOptions().edge_fraction] * 2
+    # a grey video stored as MJPG: JPEG's colour conversion leaves channels 2 levels apart
+    jpeg_grey = Background(grey.mean + np.array([0.0, 2.0, 1.0], np.float32), grey.sigma)
+    assert Tracker(body, cams, TrackOptions(), backgrounds=[jpeg_grey, bg]).anchors.foreground[0].options \
+        .edge_fraction == 0.0
+    assert [f.options.edge_fraction for f in lossy.anchors.foreground] == [SilhouetteOptions().edge_fraction, 0.0]
     assert [f.options.edge_fraction for f in lossless.anchors.foreground] == [0.0, 0.0]
-    view = np.full((240, 320, 3), 120, np.uint8)
+    view = np.tile(colour.astype(np.uint8), (240, 320, 1))
     view[100:140, 100:200] = (20, 230, 40)
-    view[98:100, 100:200] = view[140:142, 100:200] = (100, 140, 110)   # a weak copy beside it
+    subject = np.array([20, 230, 40], np.float32)
+    view[98:100, 100:200] = view[140:142, 100:200] = (colour + 0.2 * (subject - colour)).astype(np.uint8)  # a weak copy
     truth = np.zeros((240, 320), bool)
     truth[100:140, 100:200] = True
     m_lossy = lossy.anchors.foreground[0].mask(view)
