@@ -260,3 +260,32 @@ def test_as_written_is_what_the_reader_gives_back(w, t, scale):
     T = forward_kinematics(body, pose)
     back = parse_pose_line(PoseFrame.from_T(3, 0.1, "ok", body, T).to_json()).T_array(body)
     assert np.array_equal(as_written(T), back)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_ctrl_c_that_python_drops_still_stops_the_command():
+    """Python drops a KeyboardInterrupt raised in a finaliser; the flag the handler also sets makes the
+    next check_interrupt raise it (the track loop checks once a frame); the handler is the command's only."""
+    import signal
+
+    from mvtrack import cli
+
+    before = signal.getsignal(signal.SIGINT)
+    seen = {}
+
+    @cli.guard("probe")
+    def probe():
+        seen["handler"] = signal.getsignal(signal.SIGINT)
+
+        class Finaliser:
+            def __del__(self):
+                signal.raise_signal(signal.SIGINT)   # the exception is lost here ("ignored in __del__")
+
+        Finaliser()
+        cli.check_interrupt()
+        seen["not reached"] = True
+
+    with pytest.raises(SystemExit) as exc:
+        probe()
+    assert exc.value.code == 130 and "not reached" not in seen
+    assert seen["handler"] is not before and signal.getsignal(signal.SIGINT) is before

@@ -14,7 +14,9 @@ import functools
 import importlib
 import logging
 import os
+import signal
 import sys
+import threading
 
 import click
 
@@ -70,6 +72,33 @@ def progress_enabled() -> bool:
     return not (os.environ.get("MVTRACK_PROGRESS", "").strip() == "0" and not sys.stderr.isatty())
 
 
+class _Interrupt:
+    """Ctrl-C (SIGINT) as a flag as well as a KeyboardInterrupt: Python drops the exception when the
+    signal lands in a finaliser or a C callback, the flag stays for :func:`check_interrupt`."""
+
+    flag = threading.Event()
+
+    @classmethod
+    def handler(cls, signum, frame):
+        cls.flag.set()
+        raise KeyboardInterrupt
+
+    @classmethod
+    def install(cls):
+        """The handler, where Python's default one is installed (main thread); returns the old one."""
+        cls.flag.clear()
+        if threading.current_thread() is not threading.main_thread() or \
+                signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+            return None
+        return signal.signal(signal.SIGINT, cls.handler)
+
+
+def check_interrupt() -> None:
+    """Raise KeyboardInterrupt if Ctrl-C came since the command started (long loops call it)."""
+    if _Interrupt.flag.is_set():
+        raise KeyboardInterrupt
+
+
 def guard(name: str):
     """The standard error handling of a command (also for subcommands of a group):
     MvtrackError -> one line ``mvtrack NAME: error: ...`` and its exit code."""
@@ -77,6 +106,7 @@ def guard(name: str):
     def deco(fn):
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
+            old = _Interrupt.install()
             try:
                 return fn(*args, **kwargs)
             except MvtrackError as exc:
@@ -95,6 +125,9 @@ def guard(name: str):
                 except Exception:
                     pass
                 sys.exit(0)
+            finally:
+                if old is not None:
+                    signal.signal(signal.SIGINT, old)
 
         return wrapper
 

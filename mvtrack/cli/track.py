@@ -8,7 +8,7 @@ import time
 
 import click
 
-from . import command, progress_enabled
+from . import check_interrupt, command, progress_enabled
 
 log = logging.getLogger(__name__)
 
@@ -253,6 +253,7 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
     t_first: list[float] = []
 
     def progress(n):
+        check_interrupt()   # a Ctrl-C that Python's handler lost (see mvtrack.cli.check_interrupt)
         if not t_first and n >= 2:   # the first solved frame written (n = 1: the initial pose)
             t_first.append(time.perf_counter())
         if bar is not None:
