@@ -61,9 +61,16 @@ def count_lines(path) -> int:
         return 0
 
 
+def _default_sigint():
+    # a test run started in the background (`make test &`) inherits an ignored SIGINT, and Python
+    # keeps it ignored: give the child the default disposition, as a terminal's command has
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start_track(cap, out, *extra):
     return subprocess.Popen([sys.executable, "-m", "mvtrack", "-q", *track_args(cap, out, *extra)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_sigint)
 
 
 def interrupt_after(proc, out, n_lines: int, sig) -> tuple[int, str]:
@@ -270,6 +277,7 @@ def test_a_ctrl_c_that_python_drops_still_stops_the_command():
 
     from mvtrack import cli
 
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)   # as in a terminal (see _default_sigint)
     before = signal.getsignal(signal.SIGINT)
     seen = {}
 
@@ -285,7 +293,11 @@ def test_a_ctrl_c_that_python_drops_still_stops_the_command():
         cli.check_interrupt()
         seen["not reached"] = True
 
-    with pytest.raises(SystemExit) as exc:
-        probe()
+    try:
+        with pytest.raises(SystemExit) as exc:
+            probe()
+    finally:
+        restored = signal.signal(signal.SIGINT, outer)
+    assert restored is before
     assert exc.value.code == 130 and "not reached" not in seen
-    assert seen["handler"] is not before and signal.getsignal(signal.SIGINT) is before
+    assert seen["handler"] is not before
