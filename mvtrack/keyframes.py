@@ -29,6 +29,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
+from dataclasses import replace
 
 import numpy as np
 
@@ -120,6 +121,15 @@ REFIT_BACKOFF = 15
 FIRST_FRAME_BACKGROUND = True
 FIRST_FRAME_MAX_COVERAGE = 0.7
 FIRST_FRAME_HOLE_PX = 4
+#: ... and on lossy colour video that first frame is a background with its own compression artefacts,
+#: which the next frames' differ from: the smallest colour difference that counts as foreground there
+#: (grey levels; silhouette.SilhouetteOptions.min_difference is 12). Two frames' artefacts: mp4v frames
+#: differ from a clean background by up to 14.5 levels away from the subject (99th percentile, the
+#: harness's kick60_mp4v), two compressed frames by about sqrt(2) as much. Measured without a clip
+#: (harness recordings, mean joint error mm, 12 -> 20): MJPG punch60 35.9 -> 20.8, spin120 31.0 -> 20.4,
+#: kick60 12.8 -> 13.1, cartwheel60 8.4 (no first-frame background); mp4v kick60 36.5 -> 11.7,
+#: punch60 45.9 -> 25.4. Lossless and grey video keep 12.
+FIRST_FRAME_LOSSY_MIN_DIFF = 20.0
 #: Partial holes, in the views that keep their background model: the model pixels it calls background at
 #: the first frame, opened by a disc of this radius (px at 240 rows) -- an initial pose a few centimetres
 #: off leaves thin strips along the outline, which the opening removes, while a median that holds a part
@@ -290,8 +300,13 @@ class KeyFrames:
                              100.0 * np.count_nonzero(holes[-1] & model) / n_model)
                 continue
             fg = anchors.foreground[vi]
+            # its noise: from each image; on lossy colour video (the views whose masks drop the halo)
+            # no difference below FIRST_FRAME_LOSSY_MIN_DIFF counts
+            opts = fg.options
+            if opts.edge_fraction > 0:
+                opts = replace(opts, min_difference=max(opts.min_difference, FIRST_FRAME_LOSSY_MIN_DIFF))
             anchors.foreground[vi] = ForegroundModel(Background(np.ascontiguousarray(und[vi], np.float32)),
-                                                     fg.options)   # its noise: from each image
+                                                     opts)
             holes.append(cv2.dilate(model.astype(np.uint8), _disc(FIRST_FRAME_HOLE_PX * scale)).astype(bool))
             log.info("track: %s: the background model holds the subject (%.0f%% of the model at the first frame "
                      "is foreground): its background is the first frame outside the subject", tr.cameras[vi].name,

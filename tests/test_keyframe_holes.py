@@ -10,6 +10,7 @@ background is exact there) and the subject's place as a hole the checks ignore.
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from conftest import ring_cameras
 
 from mvtrack.keyframes import FIRST_FRAME_MAX_COVERAGE, KeyFrames
@@ -149,3 +150,37 @@ def test_an_initial_pose_off_by_centimetres_makes_no_hole(body, rng):
     assert max(overhang) > 0.1, overhang   # the model is visibly off the subject
     kf.find_holes(views, T_off)
     assert kf.holes is None
+
+
+@pytest.mark.parametrize("lossy", [True, False])
+def test_a_first_frame_background_of_lossy_colour_video_ignores_smaller_differences(body, rng, lossy):
+    """One compressed frame as the background: its artefacts and the next frames' add up, so on lossy
+    colour video the replaced views need FIRST_FRAME_LOSSY_MIN_DIFF grey levels (lossless: the usual)."""
+    from mvtrack import keyframes as K
+    from mvtrack.silhouette import SilhouetteOptions
+
+    cams, pose, T, renders, room, views = _base(body, rng)
+    bgs = [Background(v.astype(np.float32), np.full(v.shape[:2], 2, np.float32)) for v in views]
+    tr = Tracker(body, cams, TrackOptions(lossy_video=lossy), backgrounds=bgs)
+    kf = KeyFrames(tr, 30.0)
+    kf.find_holes(views, T)
+    want = K.FIRST_FRAME_LOSSY_MIN_DIFF if lossy else SilhouetteOptions().min_difference
+    assert [f.options.min_difference for f in tr.anchors.foreground] == [want] * len(cams)
+    # a patch 16 grey levels brighter (along each pixel's colour) away from the subject: foreground
+    # only on lossless video
+    fracs = []
+    for f, v, (lab, _) in zip(tr.anchors.foreground, views, renders):
+        patch = np.zeros(lab.shape, bool)
+        patch[10:50, 10:50] = True
+        assert not np.any(lab[patch])
+        w = v.copy()
+        c = v[patch].astype(np.float64)
+        norm = np.linalg.norm(c, axis=1, keepdims=True)
+        ok = (norm[:, 0] > 40) & (c.max(axis=1) * (1 + 16 / np.maximum(norm[:, 0], 1)) < 254)
+        c = np.where(ok[:, None], c * (1 + 16 / np.maximum(norm, 1)), c)
+        w[patch] = np.round(c).astype(np.uint8)
+        sel = np.zeros(lab.shape, bool)
+        sel[patch] = ok
+        fracs.append(f.raw(w).astype(bool)[sel].mean())
+    frac = float(np.mean(fracs))
+    assert (frac < 0.05) if lossy else (frac > 0.5), frac
