@@ -423,6 +423,15 @@ def _require(body: Body, motion: str) -> None:
                          f"(built-in motions drive the 12-part model)")
 
 
+def _check_sampling(body: Body, motion: str, n_frames: int, fps: float, speed: float) -> None:
+    """The body drives ``motion`` (:func:`_require`) and the sampling is valid."""
+    _require(body, motion)
+    if n_frames < 1:
+        raise InputError(f"motion: expected at least 1 frame, got {n_frames}")
+    if not fps > 0 or not speed > 0:
+        raise InputError(f"motion: fps and speed must be positive, got fps={fps}, speed={speed}")
+
+
 def _ankle_len(body: Body, shin: str, marker: str) -> float:
     mk = body.parts[body.index[shin]].markers.get(marker)
     if mk is not None:
@@ -484,11 +493,7 @@ def realise(body: Body, script: Script, n_frames: int, fps: float, rng: np.rando
     ``speed`` scales the tempo (2 = twice as fast); frames past the end of
     the script hold its last pose. ``jitter`` scales the random variation.
     """
-    _require(body, "script")
-    if n_frames < 1:
-        raise InputError(f"motion: expected at least 1 frame, got {n_frames}")
-    if not fps > 0 or not speed > 0:
-        raise InputError(f"motion: fps and speed must be positive, got fps={fps}, speed={speed}")
+    _check_sampling(body, "script", n_frames, fps, speed)
     idx = body.index
     P = len(body.parts)
     F = int(n_frames)
@@ -1216,11 +1221,7 @@ def cartwheel(body: Body, n_frames: int, fps: float, rng: np.random.Generator | 
     floor, something always touches it, and support passes foot, hand, hand,
     foot as the geometry dictates.
     """
-    _require(body, "cartwheel")
-    if n_frames < 1:
-        raise InputError(f"motion: expected at least 1 frame, got {n_frames}")
-    if not fps > 0 or not speed > 0:
-        raise InputError(f"motion: fps and speed must be positive, got fps={fps}, speed={speed}")
+    _check_sampling(body, "cartwheel", n_frames, fps, speed)
     idx = body.index
     F = int(n_frames)
     dur = CARTWHEEL_DURATION

@@ -138,7 +138,8 @@ class TrackOptions:
         lossy_video: the video is lossy (the default: real video is compressed): the foreground
             masks of its colour views drop the halo that subsampled chroma and ringing leave beside
             the subject's outline (:func:`mvtrack.silhouette.suppress_halo`); on lossless or grey
-            video that step only thins motion-blurred limbs and texture next to strong contrast. ``mvtrack track`` sets it from the video's codec
+            video that step only thins motion-blurred limbs and texture next to strong contrast.
+            ``mvtrack track`` sets it from the video's codec
             (:attr:`mvtrack.video.VideoSource.lossless`).
     """
 
@@ -371,7 +372,6 @@ class Tracker:
         self.anchors = None
         if options.silhouette or options.template or options.refit or options.edges:
             from .anchors import Anchors, CachedRenderer, foreground_models
-
             from .silhouette import SilhouetteOptions
 
             # the halo of lossy colour video (a grey view has no chroma to bleed)
