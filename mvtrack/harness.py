@@ -386,6 +386,19 @@ def select_scenarios(spec: str, long_frames: int | None = None, codec: str | Non
     return chosen
 
 
+def _summary(r: Run) -> dict:
+    """A run's summary; a long sequence's also over its last 500 frames."""
+    return r.summary(500 if len(r.frames) >= 1500 else None)
+
+
+def _report(rows: list[tuple[str, str, dict]], json_path: str | None) -> None:
+    """The table on stdout, and as JSON at ``json_path`` when given."""
+    print(format_table(rows))
+    if json_path:
+        with open(json_path, "w") as f:
+            json.dump([{"recording": a, "configuration": b, **c} for a, b, c in rows], f, indent=1)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mvtrack.harness", description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="docs/drift.png", help="PNG to write")
@@ -406,12 +419,7 @@ def main(argv=None) -> int:
     if args.replot:
         panels = merge_panels(*(_load_curves(p) for p in args.replot.split(",")))
         plot(panels, args.out, PLOT_TITLE)
-        rows = [(label.split(":")[0], r.name, r.summary(500 if len(r.frames) >= 1500 else None))
-                for label, runs in panels for r in runs]
-        print(format_table(rows))
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump([{"recording": a, "configuration": b, **c} for a, b, c in rows], f, indent=1)
+        _report([(label.split(":")[0], r.name, _summary(r)) for label, runs in panels for r in runs], args.json)
         return 0
     chosen = select_scenarios(args.scenarios, args.long_frames, args.codec)
     cfgs = configurations()
@@ -425,7 +433,7 @@ def main(argv=None) -> int:
         runs = []
         for name, opt in cfgs.items():
             r = run(rec, opt, name, background=background_of(name))
-            s = r.summary(500 if len(r.frames) >= 1500 else None)
+            s = _summary(r)
             log.info("%s / %s: %s", sc.name, name, s)
             runs.append(r)
             rows.append((sc.name, name, s))
@@ -433,11 +441,7 @@ def main(argv=None) -> int:
     plot(panels, args.out, PLOT_TITLE)
     if args.curves:
         _save_curves(panels, args.curves)
-    table = format_table(rows)
-    print(table)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump([{"recording": a, "configuration": b, **c} for a, b, c in rows], f, indent=1)
+    _report(rows, args.json)
     return 0
 
 
