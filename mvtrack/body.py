@@ -150,6 +150,8 @@ class StateLayout:
                                        for a in chain]).astype(np.int64) if chain else np.zeros(0, np.int64)
                        for chain in body.ancestors]
         self.labels = [f"{body.parts[j].name}.{d}" for j, d in self.columns]
+        self._col_part = np.array([j for j, _ in self.columns], dtype=np.int64)
+        self._col_code = np.array([DOF_NAMES.index(d) for _, d in self.columns], dtype=np.int64)
 
     def part_slice(self, j: int) -> slice:
         return self._slices[j]
@@ -162,10 +164,8 @@ class StateLayout:
         return max((len(c) for c in self._chain), default=0)
 
     def column_arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        """(n,) part index and (n,) dof code (0..5 for tx..rz) of each column."""
-        part = np.array([j for j, _ in self.columns], dtype=np.int64)
-        code = np.array([DOF_NAMES.index(d) for _, d in self.columns], dtype=np.int64)
-        return part, code
+        """(n,) part index and (n,) dof code (0..5 for tx..rz) of each column (new arrays)."""
+        return self._col_part.copy(), self._col_code.copy()
 
     def chain_table(self) -> tuple[np.ndarray, np.ndarray]:
         """(P, max_chain) columns of each part's chain, padded with -1; (P,) lengths."""

@@ -96,6 +96,11 @@ LM_MU_MAX = 1e6
 LM_ABS_DAMPING = 1e-6
 #: A stage stops when an accepted step lowers the cost by less than this fraction.
 REL_COST_TOL = 2e-3
+#: A trial step whose largest rotation (rad) and translation (m) are below these moves no model point
+#: by more than about 0.1 mm (at a 1 m lever): the damping is so large that the render cannot change,
+#: and the stage ends instead of raising the damping further (each trial re-renders every view).
+LM_MIN_STEP_ROT = 1e-4
+LM_MIN_STEP_TRANS = 1e-4
 #: Largest rotation (rad) and translation (m) of any dof in one step.
 MAX_ROT_STEP = 0.3
 MAX_TRANS_STEP = 0.15
@@ -1600,6 +1605,8 @@ class _Fitter:
                     mu *= LM_MU_UP
                     continue
                 step = self._clamp(step, cols, nc)
+                if self._negligible(step, cols, nc):
+                    break
                 delta = np.zeros(self.kin.n)
                 delta[cols] = step[:nc]
                 logf = self.log_factors + step[nc:] if with_body else self.log_factors
@@ -1626,6 +1633,13 @@ class _Fitter:
         self.stages.append(entry)
         log.debug("fit-init: level %d %-5s %2d steps %2d renders cost %.4g -> %.4g", level, stage,
                   entry.iterations, entry.evaluations, entry.cost_start, cost)
+
+    def _negligible(self, step: np.ndarray, cols: np.ndarray, nc: int) -> bool:
+        """Is no dof of the step (pose dofs, and body factors) above LM_MIN_STEP_*?"""
+        rot = self.is_rot[cols]
+        a = np.abs(step[:nc])
+        return bool(np.all(a[rot] < LM_MIN_STEP_ROT) and np.all(a[~rot] < LM_MIN_STEP_TRANS)
+                    and np.all(np.abs(step[nc:]) < LM_MIN_STEP_TRANS))
 
     def _clamp(self, step: np.ndarray, cols: np.ndarray, nc: int) -> np.ndarray:
         """Scale the step so no dof moves more than MAX_*_STEP."""

@@ -81,24 +81,26 @@ def joint_inconsistency(body: Body, T_world_part: np.ndarray) -> float:
 
 
 def apply_increment(body: Body, pose: Pose, delta: np.ndarray) -> Pose:
-    """Integrate a motion vector ``delta`` (n,) onto ``pose`` (exact exp map)."""
+    """Integrate a motion vector ``delta`` (n,) onto ``pose`` (exact exp map).
+
+    A part's translation dofs move the root along the part's own axes (before its
+    rotation increment); its rotation dofs turn it, ``R_local <- R_local exp(w)``
+    (projected back onto a rotation).
+    """
     lay = body.layout
     delta = np.asarray(delta, float)
     if delta.shape != (lay.n,):
         raise ValueError(f"delta: expected shape ({lay.n},), got {delta.shape}")
+    part, code = lay.column_arrays()
+    V = np.zeros((len(body.parts), 6))
+    V[part, code] = delta
     R = pose.R_local.copy()
     t = pose.t_root.copy()
-    for j, part in enumerate(body.parts):
-        sl = lay.part_slice(j)
-        if sl.stop == sl.start:
-            continue
-        v = np.zeros(6)
-        for k, d in zip(range(sl.start, sl.stop), part.dof):
-            v[DOF_NAMES.index(d)] = delta[k]
-        if np.any(v[:3]):
-            t = t + R[j] @ v[:3]
-        if np.any(v[3:]):
-            R[j] = orthonormalize(R[j] @ exp_so3(v[3:]))
+    for j in np.flatnonzero(np.any(V[:, :3] != 0, axis=1)):
+        t = t + R[j] @ V[j, :3]
+    rot = np.flatnonzero(np.any(V[:, 3:] != 0, axis=1))
+    if len(rot):
+        R[rot] = orthonormalize(R[rot] @ exp_so3(V[rot, 3:]))
     return Pose(R, t)
 
 

@@ -13,9 +13,14 @@ SMALL_ANGLE = 1e-8
 
 
 def skew(w: np.ndarray) -> np.ndarray:
-    """(3,) -> (3, 3) cross-product matrix, ``skew(w) @ v == cross(w, v)``."""
-    wx, wy, wz = w
-    return np.array([[0.0, -wz, wy], [wz, 0.0, -wx], [-wy, wx, 0.0]])
+    """(..., 3) -> (..., 3, 3) cross-product matrices, ``skew(w) @ v == cross(w, v)``."""
+    w = np.asarray(w, dtype=float)
+    if w.shape[-1:] != (3,):
+        raise ValueError(f"w: expected shape (..., 3), got {w.shape}")
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return K
 
 
 def small_rotation(w: np.ndarray) -> np.ndarray:
@@ -24,13 +29,15 @@ def small_rotation(w: np.ndarray) -> np.ndarray:
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
-    """Rotation vector (3,) -> rotation matrix (3, 3) (Rodrigues)."""
+    """Rotation vectors (..., 3) -> rotation matrices (..., 3, 3) (Rodrigues)."""
     w = np.asarray(w, dtype=float)
-    th = float(np.linalg.norm(w))
     K = skew(w)
-    if th < SMALL_ANGLE:
-        return np.eye(3) + K + 0.5 * K @ K
-    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * (K @ K)
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    small = th < SMALL_ANGLE
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
+    return np.eye(3) + a * K + b * (K @ K)
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:
@@ -56,10 +63,11 @@ def log_so3(R: np.ndarray) -> np.ndarray:
 
 
 def orthonormalize(R: np.ndarray) -> np.ndarray:
-    """Nearest proper rotation to ``R`` (SVD projection)."""
+    """Nearest proper rotations to ``R`` (..., 3, 3) (SVD projection)."""
     U, _, Vt = np.linalg.svd(np.asarray(R, dtype=float))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
+    D = np.ones(U.shape[:-2] + (3,))
+    D[..., 2] = np.sign(np.linalg.det(U @ Vt))
+    return (U * D[..., None, :]) @ Vt
 
 
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -120,3 +120,30 @@ def test_dof_subset_layout(body):
     p = np.array([0.0, 0.0, -0.2])
     J = point_jacobian(arm, T, j, (T[j, :3, :3] @ p + T[j, :3, 3])[None])[0]
     np.testing.assert_allclose(J, _fd_point_jacobian(arm, pose, j, p), atol=1e-8)
+
+
+def test_apply_increment_equals_part_by_part_integration(body, rng):
+    """The vectorised integration equals the definition, one part at a time: the root's translation
+    dofs along its axes, every rotation R_local <- R_local exp(w); parts whose dofs are all zero keep
+    their rotation bit for bit."""
+    from mvtrack.body import DOF_NAMES
+    from mvtrack.rotations import exp_so3
+
+    lay = body.layout
+    for _ in range(20):
+        pose = random_pose(body, rng)
+        d = rng.normal(0, 0.3, lay.n)
+        d[rng.random(lay.n) < 0.4] = 0.0
+        R, t = pose.R_local.copy(), pose.t_root.copy()
+        for j, part in enumerate(body.parts):
+            v = np.zeros(6)
+            for k, name in zip(range(lay.part_slice(j).start, lay.part_slice(j).stop), part.dof):
+                v[DOF_NAMES.index(name)] = d[k]
+            t = t + R[j] @ v[:3]
+            if np.any(v[3:]):
+                R[j] = R[j] @ exp_so3(v[3:])
+            else:
+                np.testing.assert_array_equal(apply_increment(body, pose, d).R_local[j], pose.R_local[j])
+        out = apply_increment(body, pose, d)
+        np.testing.assert_allclose(out.R_local, R, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(out.t_root, t, rtol=0, atol=1e-12)

@@ -52,3 +52,26 @@ def test_euler_roundtrip(order, rng):
     a = rng.uniform(-1.0, 1.0, 3)
     R = euler_to_matrix(a, order)
     np.testing.assert_allclose(matrix_to_euler(R, order), a, atol=1e-10)
+
+
+def test_stacked_forms_equal_one_at_a_time(rng):
+    """exp_so3, skew and orthonormalize take stacks (..., 3) / (..., 3, 3): each element as alone,
+    including the Taylor branch (a zero and a tiny vector) and a half turn."""
+    w = rng.normal(size=(2, 4, 3))
+    w[0, 0] = 0.0
+    w[0, 1] = [1e-10, 0.0, 0.0]
+    w[1, 0] *= np.pi / np.linalg.norm(w[1, 0])
+    E, K = exp_so3(w), skew(w)
+    assert E.shape == K.shape == (2, 4, 3, 3)
+    M = E + 1e-3 * rng.normal(size=E.shape)
+    Q = orthonormalize(M)
+    for i in np.ndindex(2, 4):
+        np.testing.assert_array_equal(K[i], skew(w[i]))
+        np.testing.assert_allclose(E[i], exp_so3(w[i]), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(Q[i], orthonormalize(M[i]), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(exp_so3(w[0, 0]), np.eye(3), rtol=0, atol=0)
+
+
+def test_skew_rejects_wrong_shape():
+    with pytest.raises(ValueError, match=r"expected shape \(\.\.\., 3\), got \(4,\)"):
+        skew(np.zeros(4))
