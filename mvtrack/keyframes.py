@@ -57,6 +57,15 @@ IOU_FLOOR = 0.45
 IOU_ACCEPT_DROP = 0.06
 #: ... and at least this.
 IOU_ACCEPT_FLOOR = 0.55
+#: An ok frame whose mean IoU stays below the recovery bound (max(IOU_ACCEPT_FLOOR, reference -
+#: IOU_ACCEPT_DROP)) once MISMATCH_MIN_HISTORY ok frames make the reference is written ``degraded``
+#: (flag silhouette_mismatch). Measured over 24 harness runs (14 recordings, clip and median backgrounds,
+#: lossy codecs): such frames' worst joint was > 100 mm off in 79 % (median 263 mm), the other frames'
+#: in 11 % (median 20 mm). With 5 frames of history, the first frames of a track started at the
+#: truth (IoU 1.0) set a reference no later frame reaches (a 16-frame test scene went degraded with
+#: joints 25 mm off).
+MISMATCH_STATUS = True
+MISMATCH_MIN_HISTORY = 30
 #: A frame is trusted for a template refresh when its IoU is within this of the recent median.
 IOU_TRUST_DROP = 0.03
 #: Ok frames whose IoUs form the reference, and its quantile.
@@ -386,7 +395,7 @@ class KeyFrames:
             (pose, res) -- possibly the re-fitted pose, ``res`` with status, flags and
             ``res.terms`` (``iou``, ``iou_min``, ``refit``) updated.
         """
-        from .tracker import STATUS_LOST, STATUS_OK
+        from .tracker import FLAG_MISMATCH, STATUS_LOST, STATUS_OK
 
         anchors = self.tracker.anchors
         data = anchors.next_frame if anchors is not None else None
@@ -470,6 +479,11 @@ class KeyFrames:
         if not (mean >= IOU_FLOOR) and res.status == STATUS_OK:
             res.status = STATUS_LOST
             flags.add("silhouette_low")
+        if MISMATCH_STATUS and res.status == STATUS_OK and mean < accept and \
+                len(self._ok_values("iou")) >= MISMATCH_MIN_HISTORY:
+            # below what a re-fit must reach to recover a frame, and no re-fit reached it: written degraded
+            # (the policy goes on as with an ok frame: what a re-fit could not mend, a loss would not either)
+            flags.add(FLAG_MISMATCH)
         res.terms["iou"] = mean if np.isfinite(mean) else None
         res.terms["iou_min"] = worst if np.isfinite(worst) else None
         if outcome is not None:

@@ -118,7 +118,7 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
             consecutive from ``start``, or it starts from another initial pose.
         OutputError: the file cannot be read or cut.
     """
-    from .tracker import RESIDUAL_HISTORY, starts_loss
+    from .tracker import RESIDUAL_HISTORY, STATUS_OK, policy_status, starts_loss
 
     path = os.fspath(path)
     if history_len is None:
@@ -152,12 +152,12 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
             if np.abs(f.T_array(body, path) - T_init).max() > INIT_MATCH_TOL:
                 raise InputError(f"{path}: cannot resume: its first frame is not the initial pose given "
                                  f"by --init (an output of another run?)")
-        if f.ok and not f.extra.get("init", False):
+        if policy_status(f.status) == STATUS_OK and not f.extra.get("init", False):
             r = f.extra.get("residual")
             if not isinstance(r, (int, float)) or isinstance(r, bool):
                 raise InputError(f"{path}: line {n + 1}: cannot resume: no residual (not a track output)")
             history.append(float(r))
-        recent.append((f.status, list(f.extra.get("flags", []) or []), dict(f.extra.get("terms", {}) or {})))
+        recent.append((policy_status(f.status), list(f.extra.get("flags", []) or []), dict(f.extra.get("terms", {}) or {})))
         prev, last = last, f
         n += 1
     if last is None:

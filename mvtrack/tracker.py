@@ -91,6 +91,22 @@ MAX_ROTATION_SPEED = 60.0
 BLANK_STD = 2.0
 
 STATUS_OK, STATUS_LOST, STATUS_DIVERGED = "ok", "lost", "diverged"
+#: Written for a frame the tracker carries on from as ok whose silhouettes stayed below the re-fit
+#: acceptance bound (flag ``silhouette_mismatch``, :meth:`mvtrack.keyframes.KeyFrames.check`): the
+#: images say it is wrong somewhere, and no re-fit could say where.
+STATUS_DEGRADED = "degraded"
+#: The flag that makes an ok frame be written ``degraded``.
+FLAG_MISMATCH = "silhouette_mismatch"
+
+
+def written_status(status: str, flags) -> str:
+    """The status a frame is written with: ``degraded`` for an ok frame flagged ``silhouette_mismatch``."""
+    return STATUS_DEGRADED if status == STATUS_OK and FLAG_MISMATCH in flags else status
+
+
+def policy_status(status: str) -> str:
+    """The status the tracker continued with, from a written one (``degraded`` -> ``ok``; resume)."""
+    return STATUS_OK if status == STATUS_DEGRADED else status
 
 
 @dataclass(frozen=True)
@@ -698,7 +714,7 @@ def starts_loss(status: str, flags) -> bool:
     Every frame not ok does, except one that is only ill-conditioned (a weakly observed
     direction was damped and kept its pose; nothing says the pose is wrong).
     """
-    if status == STATUS_OK:
+    if policy_status(status) == STATUS_OK:
         return False
     flags = set(flags)
     return not (status == STATUS_DIVERGED and "ill_conditioned" in flags
@@ -960,7 +976,7 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
                 history = (history + [round(res.residual, 4)])[-RESIDUAL_HISTORY:]  # as written
             prev_pose, pose = pose, new_pose
             tracker.advance()
-            status = res.status
+            status = written_status(res.status, res.flags)
             res.timings["render"] = 1e3 * t_render
             res.timings["gradients"] = 1e3 * t_grad
             extra = res.extra()

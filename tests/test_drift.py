@@ -138,3 +138,32 @@ def test_harness_scenario_selection_and_codec_variants():
     assert lossy[0].sim_options().codec == "mjpg"
     with pytest.raises(SystemExit, match="unknown scenario 'punch'"):
         H.select_scenarios("punch")
+
+
+def test_an_unexplained_silhouette_is_written_degraded(rec, monkeypatch):
+    """From frame 32 a box the background model does not know stands beside the subject in every view:
+    the silhouettes no longer fit and no re-fit can mend them, so those frames are written
+    ``degraded`` (flag silhouette_mismatch; the reference needs 30 ok frames); the frames before stay
+    ok, and the tracking itself is that of an ok frame: the poses equal a run that writes them ok."""
+    import mvtrack.keyframes as kf
+
+    boxed = replace(rec)
+    frames = [list(v) for v in rec.frames]
+    for k in range(32, len(frames)):
+        for i, v in enumerate(frames[k]):
+            v = v.copy()
+            v[190:215, 40:60] = (40, 200, 230)   # a box on the floor, left of the subject
+            frames[k][i] = v
+    boxed.frames = frames
+    boxed.init_T = rec.truth[0].T_array(rec.body)
+    out = _track(boxed, ON)
+    st = [f.status for f in out]
+    assert all(s == "ok" for s in st[:32]), st[:32]
+    assert st[33:].count("degraded") >= 0.8 * len(st[33:]), st
+    assert all("silhouette_mismatch" in f.extra["flags"] for f in out if f.status == "degraded")
+    monkeypatch.setattr(kf, "MISMATCH_STATUS", False)
+    plain = _track(boxed, ON)
+    assert all(f.status == "ok" for f in plain[32:] if "silhouette_low" not in f.extra["flags"])
+    for a, b in zip(out, plain):
+        for name in a.parts:
+            np.testing.assert_array_equal(a.parts[name], b.parts[name])

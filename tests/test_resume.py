@@ -94,7 +94,7 @@ def full(cap, tmp_path_factory):
     assert proc.returncode == 0, err
     rows = lines_of(out)
     assert len(rows) == N_FRAMES and [r["frame"] for r in rows] == list(range(N_FRAMES))
-    assert sum(r["status"] == "ok" for r in rows) == N_FRAMES
+    assert all(r["status"] in ("ok", "degraded") for r in rows)   # nothing lost (degraded: tracked on)
     return out, rows
 
 
@@ -136,9 +136,12 @@ def test_resume_extends_a_shorter_run_and_leaves_a_complete_one_alone(cap, full,
     assert res.exit_code == 0, res.output
     res = runner.invoke(main, ["-q", *track_args(cap, out, "--resume", "--frames", "12")])
     assert res.exit_code == 0 and count_lines(out) == 12     # already complete: nothing appended
-    res = runner.invoke(main, ["-q", *track_args(cap, out, "--resume", "--frames", "30")])
+    # stop right after the first frame written degraded, if any (the resumed run continues from a written
+    # status that is not the tracker's own)
+    k = next((i + 1 for i, r in enumerate(full[1]) if r["status"] == "degraded"), 30)
+    res = runner.invoke(main, ["-q", *track_args(cap, out, "--resume", "--frames", str(k))])
     assert res.exit_code == 0, res.output
-    assert lines_of(out) == full[1][:30]
+    assert lines_of(out) == full[1][:k]
     res = runner.invoke(main, ["-q", *track_args(cap, out, "--resume")])
     assert res.exit_code == 0, res.output
     assert lines_of(out) == full[1]

@@ -153,7 +153,7 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
 
     VIDEO is one quad video (layout quad) or one video per camera in rig order
     (layout separate). One pose line per frame is written as soon as it is
-    solved, with its status (ok, lost, diverged), residual, number of
+    solved, with its status (ok, lost, diverged, degraded), residual, number of
     equations, iterations and timings.
     """
     from ._startup import T0
