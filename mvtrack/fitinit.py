@@ -39,9 +39,9 @@ smooth cost (a limb inside the trunk's silhouette, legs crossed the wrong way),
 then everything again; the same at full size. Soft joint limits keep knees and
 elbows bending the way they can.
 
-Optionally the body's overall size and the lengths of paired limbs are fitted
-as well (:func:`scale_body`), for a body model that is only an approximation
-of the subject.
+Optionally the body's overall size, the lengths of paired limbs and its girth
+(the radii of limbs and trunk) are fitted as well (:func:`scale_body`), for a
+body model that is only an approximation of the subject.
 
 :func:`fit_pose` is the library entry point: it starts from any pose (a user's
 guess, or the tracker's current estimate when it re-fits a key frame, see
@@ -112,6 +112,14 @@ CANNY_LOW, CANNY_HIGH = 40, 120
 DEPTH_JUMP = 0.03
 #: Prior weight on log scale factors of the body (per unit of cost, at full resolution).
 BODY_PRIOR_WEIGHT = 50.0
+#: Prior weight on the difference of the log length factors of a limb's two segments (upper arm and
+#: forearm, thigh and shin): a straight limb shows its length, not where its joint is. Measured with
+#: the subject's own body as the model (fit-init --fit-body on frame 0 of four harness recordings):
+#: without it the factors came out upper arm 1.08-1.22, forearm 0.78-0.91.
+BODY_RATIO_PRIOR_WEIGHT = 1000.0
+#: fit_body adds a ``body`` stage at this many of the finest levels (measured: 3 untangled the legs of a
+#: subject smaller than the model, 17 against 28 mm on frame 0, but was worse on 4 of 6 others).
+BODY_LEVELS = 2
 #: Prior on every non-root joint's rotation away from rest, ``JOINT_PRIOR / 2 *
 #: sum(c_k w_k^2)`` for the local rotation vector ``w`` (rad), in units of the
 #: full-resolution silhouette cost (divided by 4 per pyramid level). It only
@@ -218,8 +226,9 @@ class FitOptions:
             number, one per level, or None for :data:`ROBUST_SCALE_BY_LEVEL`.
         group_weights: down-weight (view, part) groups that disagree with the
             other views (robust to a part hidden in one view).
-        fit_body: also fit the overall size and paired limb lengths (adds a
-            ``body`` stage at the two finest levels unless the schedule has one).
+        fit_body: also fit the overall size, paired limb lengths and girth
+            (adds a ``body`` stage at the :data:`BODY_LEVELS` finest levels
+            unless the schedule has one).
         torso: part names of the trunk (None: the root and its children that
             have more than one child).
         seed: seed of the random limb search (stage ``search``).
@@ -329,13 +338,16 @@ def limb_groups(body: Body) -> dict[str, list[int]]:
     return {k: v for k, v in groups.items() if len(v) == 2}
 
 
-def scale_body(body: Body, scale: float = 1.0, lengths: dict[str, float] | None = None) -> Body:
-    """A body ``scale`` times larger with the listed limb groups' lengths scaled.
+def scale_body(body: Body, scale: float = 1.0, lengths: dict[str, float] | None = None,
+               girth: float = 1.0) -> Body:
+    """A body ``scale`` times larger with the listed limb groups' lengths scaled, ``girth`` times thicker.
 
     A length factor ``f`` of a group stretches each of its parts' meshes and
     markers along the part's z axis (the limb axis at rest) and scales the
-    joint offsets of its children by ``f``. The root's rest position is kept
-    (the pose carries the root position).
+    joint offsets of its children by ``f``. ``girth`` scales every part's mesh
+    and markers across its z axis (the radii of limbs and trunk; joint offsets
+    are kept). The root's rest position is kept (the pose carries the root
+    position).
     """
     lengths = lengths or {}
     groups = limb_groups(body)
@@ -348,7 +360,7 @@ def scale_body(body: Body, scale: float = 1.0, lengths: dict[str, float] | None 
     parts = []
     par = body.parent_index
     for j, p in enumerate(body.parts):
-        zs = np.array([1.0, 1.0, factor[j]])
+        zs = np.array([girth, girth, factor[j]])
         joint = np.asarray(p.joint, float).copy()
         if par[j] >= 0:
             joint = joint * factor[par[j]] * scale
@@ -956,15 +968,16 @@ class _Kinematics:
 
 def _shape_rows(body: Body, T: np.ndarray, groups: list[list[int]], part: np.ndarray,
                 p_world: np.ndarray, g_world: np.ndarray) -> np.ndarray:
-    """(N, 1 + G) d r / d (log scale, log length factors) for points fixed on their parts.
+    """(N, 2 + G) d r / d (log scale, log length factors, log girth) for points fixed on their parts.
 
     Scaling the body by ``s`` about its root moves a point by ``(p - t_root) d log s``;
     a length factor of group ``G`` moves it along every joint offset in its chain
-    whose parent is in ``G``, and along the part's own z axis if the part is in ``G``.
+    whose parent is in ``G``, and along the part's own z axis if the part is in ``G``;
+    the girth moves it away from its part's z axis, by its offset across that axis.
     """
     P = len(body.parts)
     root = int(np.flatnonzero(body.parent_index < 0)[0])
-    out = np.empty((len(part), 1 + len(groups)))
+    out = np.empty((len(part), 2 + len(groups)))
     out[:, 0] = np.einsum("nd,nd->n", g_world, p_world - T[root, :3, 3])
     par = body.parent_index
     off = body.joint_offsets
@@ -980,6 +993,7 @@ def _shape_rows(body: Body, T: np.ndarray, groups: list[list[int]], part: np.nda
                     V[k] += T[par[a], :3, :3] @ off[a]
         d = V[part] + np.where(inG[part], pz, 0.0)[:, None] * zax
         out[:, 1 + gi] = np.einsum("nd,nd->n", g_world, d)
+    out[:, -1] = np.einsum("nd,nd->n", g_world, p_world - T[part, :3, 3] - pz[:, None] * zax)
     return out
 
 
@@ -1274,7 +1288,13 @@ class _Fitter:
         named = limb_groups(body)
         self.group_names = list(named)
         self.groups = [named[k] for k in self.group_names]
-        self.log_factors = np.zeros(1 + len(self.groups))   # log scale, log lengths (cumulative)
+        self.log_factors = np.zeros(2 + len(self.groups))   # log scale, log lengths, log girth (cumulative)
+        # (pairs, factors): e_a - e_b for each limb group b whose parts are children of group a's
+        pairs = [(1 + a, 1 + c) for a, ga in enumerate(self.groups) for c, gc in enumerate(self.groups)
+                 if all(body.parent_index[j] in ga for j in gc)]
+        self.ratio_D = np.zeros((len(pairs), len(self.log_factors)))
+        for k, (a, c) in enumerate(pairs):
+            self.ratio_D[k, a], self.ratio_D[k, c] = 1.0, -1.0
         torso_names = options.torso if options.torso is not None else default_torso(body)
         for n in torso_names:
             if n not in body.index:
@@ -1292,13 +1312,15 @@ class _Fitter:
         self.col_part = np.array([j for j, _ in lay.columns], np.int64)
         self.is_rot = np.array([d.startswith("r") for _, d in lay.columns])
 
-    def current_factors(self) -> tuple[float, dict[str, float]]:
-        f = np.exp(self.log_factors)
-        return float(f[0]), {k: float(v) for k, v in zip(self.group_names, f[1:])}
+    def factors(self, log_factors: np.ndarray | None = None) -> dict[str, float]:
+        """{"scale", <limb group>..., "girth"} of ``log_factors`` (default: the current ones)."""
+        f = np.exp(self.log_factors if log_factors is None else log_factors)
+        return {"scale": float(f[0]), **{k: float(v) for k, v in zip(self.group_names, f[1:-1])},
+                "girth": float(f[-1])}
 
     def body_for(self, log_factors: np.ndarray) -> Body:
-        f = np.exp(log_factors)
-        return scale_body(self.body0, float(f[0]), {k: float(v) for k, v in zip(self.group_names, f[1:])})
+        f = self.factors(log_factors)
+        return scale_body(self.body0, f["scale"], {k: f[k] for k in self.group_names}, girth=f["girth"])
 
     def _columns(self, stage: str) -> np.ndarray:
         if stage == "torso":
@@ -1547,6 +1569,8 @@ class _Fitter:
         lcams = [lv.camera for lv in lviews]
         renderer = _make_renderer(self.body, lcams, self.cull_back)
         prior_w = BODY_PRIOR_WEIGHT / 4.0**level
+        # the body factors' prior: logf^T Q logf (each factor towards 1, a limb's segments together)
+        Q = prior_w * np.eye(len(self.log_factors)) + BODY_RATIO_PRIOR_WEIGHT / 4.0**level * self.ratio_D.T @ self.ratio_D
         joint_w = opt.joint_prior / 4.0**level
         limit_w = (opt.joint_limit_weight / opt.joint_prior) if opt.joint_prior > 0 else 0.0
         n_groups = len(lviews) * self.P
@@ -1567,7 +1591,7 @@ class _Fitter:
                 c += joint_w * joint_prior_cost(self.body, pose, limit_weight=limit_w, limits=self.limits,
                                                 reference=self.prior_ref)
             if with_body:
-                c += prior_w * float(np.sum(logf ** 2))
+                c += float(logf @ Q @ logf)
             return c
 
         T, terms = evaluate(self.pose, self.body, renderer)
@@ -1591,9 +1615,9 @@ class _Fitter:
                                         reference=self.prior_ref)
                 A[:nc, :nc] += joint_w * Hp[np.ix_(cols, cols)]
                 b[:nc] += joint_w * gp[cols]
-            if with_body:   # prior prior_w * |log f|^2 (gradient 2 prior_w log f, Gauss-Newton 2 prior_w)
-                A[nc:, nc:] += 2.0 * prior_w * np.eye(len(self.log_factors))
-                b[nc:] += 2.0 * prior_w * self.log_factors
+            if with_body:   # prior logf^T Q logf: gradient 2 Q logf, Hessian 2 Q
+                A[nc:, nc:] += 2.0 * Q
+                b[nc:] += 2.0 * Q @ self.log_factors
             diag = np.diag(A).copy()
             eps = LM_ABS_DAMPING * max(float(diag.max()), 1e-12)
             accepted = False
@@ -1690,7 +1714,7 @@ def fit_pose(cameras: Sequence[Camera], body: Body, masks: Sequence[np.ndarray],
         raise ValueError("options.schedule needs one stage list per level")
     schedule = [tuple(s) for s in options.schedule]
     if options.fit_body and not any("body" in s for s in schedule):
-        for k in range(max(0, len(schedule) - 2), len(schedule)):
+        for k in range(max(0, len(schedule) - BODY_LEVELS), len(schedule)):
             schedule[k] = schedule[k] + ("body",)
     fitter = _Fitter(cameras, body, masks, views, init, options)
     labels_before = render_labels(body, cameras, init)
@@ -1715,8 +1739,7 @@ def fit_pose(cameras: Sequence[Camera], body: Body, masks: Sequence[np.ndarray],
             fitter.run_stage(level, lviews, stage, int(options.iterations.get(stage, DEFAULT_ITERATIONS["all"])),
                              float(scale_px))
     labels_after = render_labels(fitter.body, cameras, fitter.pose)
-    s, lengths = fitter.current_factors()
-    factors = {"scale": s, **lengths} if options.fit_body else {}
+    factors = fitter.factors() if options.fit_body else {}
     return FitResult(pose=fitter.pose, T_world_part=forward_kinematics(fitter.body, fitter.pose),
                      body=fitter.body, iou_before=silhouette_iou(labels_before, fitter.masks),
                      iou_after=silhouette_iou(labels_after, fitter.masks), labels_before=labels_before,

@@ -22,7 +22,7 @@ from mvtrack.fitinit import (FitOptions, _Kinematics, _shape_rows, classify_colo
                              overlay_image, part_colours, render_labels, scale_body, search_heading)
 from mvtrack.guess import GuessSpec, pose_from_spec
 from mvtrack.imageops import level_camera
-from mvtrack.kinematics import Pose, apply_increment, forward_kinematics, point_jacobian
+from mvtrack.kinematics import Pose, apply_increment, forward_kinematics, point_jacobian, rest_pose
 from mvtrack.render import Renderer
 from mvtrack.rotations import exp_so3
 from mvtrack.silhouette import Background, foreground_mask
@@ -117,6 +117,24 @@ def test_point_rows_match_the_point_jacobian(body, rng):
     np.testing.assert_allclose(rows, ref, atol=1e-12)
 
 
+def test_scale_body_girth_scales_across_the_part_axes_only(body):
+    b = scale_body(body, 1.0, {}, girth=1.2)
+    for p0, p1 in zip(body.parts, b.parts):
+        np.testing.assert_allclose(p1.vertices, p0.vertices * [1.2, 1.2, 1.0])
+        np.testing.assert_array_equal(p1.joint, p0.joint)
+
+
+def test_limb_segment_ratio_prior_pairs_each_limb(body, cams):
+    """The ratio prior ties upper arm to forearm and thigh to shin (group b's parts are children of a's)."""
+    from mvtrack.fitinit import _Fitter
+
+    f = _Fitter(cams, body, [np.zeros((c.height, c.width), bool) for c in cams], None, rest_pose(body),
+                FitOptions(fit_body=True))
+    names = ["scale", *f.group_names, "girth"]
+    pairs = {(names[int(np.flatnonzero(r > 0)[0])], names[int(np.flatnonzero(r < 0)[0])]) for r in f.ratio_D}
+    assert pairs == {("upper_arm", "forearm"), ("thigh", "shin")}
+
+
 def test_shape_rows_match_finite_differences(body, rng):
     pose = apply_increment(body, pose_from_spec(body, GuessSpec(preset="walking")), rng.normal(0, 0.3, body.layout.n))
     T = forward_kinematics(body, pose)
@@ -130,16 +148,18 @@ def test_shape_rows_match_finite_differences(body, rng):
     S = _shape_rows(body, T, [groups[k] for k in names], part, p, g)
     p_part = np.einsum("nji,nj->ni", T[part, :3, :3], p - T[part, :3, 3])
     eps = 1e-6
-    for k in range(1 + len(names)):
-        f = np.zeros(1 + len(names))
+    assert S.shape == (N, 2 + len(names))    # log scale, log lengths, log girth
+    for k in range(2 + len(names)):
+        f = np.zeros(2 + len(names))
         f[k] = eps
         lengths = {n: np.exp(f[1 + i]) for i, n in enumerate(names)}
-        b2 = scale_body(body, np.exp(f[0]), lengths)
+        b2 = scale_body(body, np.exp(f[0]), lengths, girth=np.exp(f[-1]))
         T2 = forward_kinematics(b2, pose)
         zf = np.ones(len(body.parts))
         for n, v in lengths.items():
             zf[groups[n]] = v
-        pp = p_part * np.stack([np.ones(N), np.ones(N), zf[part]], 1) * np.exp(f[0])
+        gf = np.full(N, np.exp(f[-1]))
+        pp = p_part * np.stack([gf, gf, zf[part]], 1) * np.exp(f[0])
         p2 = np.einsum("nij,nj->ni", T2[part, :3, :3], pp) + T2[part, :3, 3]
         np.testing.assert_allclose(S[:, k], np.einsum("nd,nd->n", g, (p2 - p) / eps), atol=1e-5)
 
@@ -288,8 +308,8 @@ def test_robust_to_a_part_hidden_in_one_view(body, cams):
     assert err < MAX_MEAN_JOINT_ERROR
 
 
-def test_body_scaling_recovers_size_and_limb_lengths(body, cams):
-    true_body = scale_body(body, 1.06, {"forearm": 1.1, "thigh": 0.95})
+def test_body_scaling_recovers_size_limb_lengths_and_girth(body, cams):
+    true_body = scale_body(body, 1.06, {"forearm": 1.1, "thigh": 0.95}, girth=1.12)
     rng = np.random.default_rng(0)
     truth = walking_pose(true_body, rng)
     views, bgs = render_views(true_body, cams, truth, rng)
@@ -303,6 +323,7 @@ def test_body_scaling_recovers_size_and_limb_lengths(body, cams):
     assert f["scale"] == pytest.approx(1.06, abs=0.02)
     assert f["forearm"] == pytest.approx(1.1, abs=0.04)
     assert f["thigh"] == pytest.approx(0.95, abs=0.03)
+    assert f["girth"] == pytest.approx(1.12, abs=0.03)
     err_plain = mean_joint_error(plain.body, plain.T_world_part, T_true, true_body)
     err_fit = mean_joint_error(fitted.body, fitted.T_world_part, T_true, true_body)
     assert err_fit < 0.01 < err_plain

@@ -147,7 +147,7 @@ def _print_table(names, before, after, err: bool = False) -> None:
               help="The empty scene: a clip in the rig's layout, or an image (quad image, or one per "
                    "camera; repeat the option) [default: temporal median of the video].")
 @click.option("--fit-body", "fit_body_path", type=click.Path(dir_okay=False),
-              help="Also fit the body's size and limb lengths; write the fitted body.yaml here.")
+              help="Also fit the body's size, limb lengths and girth; write the fitted body.yaml here.")
 @click.option("--overlays", "overlay_dir", type=click.Path(file_okay=False),
               help="Write <camera>_before.png / <camera>_after.png overlays here.")
 @click.option("--edges", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
