@@ -97,10 +97,12 @@ LM_ABS_DAMPING = 1e-6
 #: A stage stops when an accepted step lowers the cost by less than this fraction.
 REL_COST_TOL = 2e-3
 #: A trial step whose largest rotation (rad) and translation (m) are below these moves no model point
-#: by more than about 0.1 mm (at a 1 m lever): the damping is so large that the render cannot change,
+#: by more than about 0.01 mm (at a 1 m lever): the damping is so large that the render cannot change,
 #: and the stage ends instead of raising the damping further (each trial re-renders every view).
-LM_MIN_STEP_ROT = 1e-4
-LM_MIN_STEP_TRANS = 1e-4
+#: (1e-4 saved as many renders but changed the outcome of the no-clip lossy recordings more: 125
+#: against 100 mm summed over six; 1e-5: 104.)
+LM_MIN_STEP_ROT = 1e-5
+LM_MIN_STEP_TRANS = 1e-5
 #: Largest rotation (rad) and translation (m) of any dof in one step.
 MAX_ROT_STEP = 0.3
 MAX_TRANS_STEP = 0.15

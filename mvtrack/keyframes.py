@@ -95,6 +95,11 @@ REFIT_MOVE_PER_IOU = 2.0
 #: to within 7 mm of the truth, and was refused by the move bound alone).
 IOU_RESTORE_DROP = 0.015
 IOU_RESTORE_GAIN = 0.03
+#: ... or when it wins back at least this fraction of the frame's shortfall from the reference (motion
+#: blur keeps even the true pose's overlap low: on the harness's 30 fps pitch, the limb search's
+#: re-fits of frames 44 and 48 put a flipped forearm back, IoU 0.877 -> 0.940 and 0.801 -> 0.907
+#: against a reference of 0.977, distal error down from 31 to 12 and 95 to 16 mm, and were refused).
+IOU_RESTORE_FRACTION = 0.5
 #: Views with silhouettes that such a correction needs (measured: with the temporal-median background
 #: of a subject throwing in place, two of four views had none, and the overrides raised the pitch's
 #: mean joint error from 21 to 58 mm).
@@ -323,6 +328,10 @@ class KeyFrames:
         self.holes = holes if any(h is not None for h in holes) else None
         anchors.holes = self.holes
 
+    def _has_holes(self) -> bool:
+        """Does some view take the model's own silhouette somewhere (a first-frame background's hole)?"""
+        return self.holes is not None and any(h is not None for h in self.holes)
+
     def _drop_holes(self, views) -> None:
         if self.holes is not None:
             self.holes = [None if vi in views else h for vi, h in enumerate(self.holes)]
@@ -433,6 +442,7 @@ class KeyFrames:
             # after a re-fit that did not bring the overlap back, fit-init's limb search (a lost limb
             # is out of reach of a local fit)
             search = REFIT_SEARCH and self._last_outcome() in ("failed", "improved")
+            pose_before, mean_before = pose, mean
             new_pose, iou2 = self._refit(pose, masks, strong=not_ok or search, search=search)
             mean2 = _r4(np.nanmean(iou2)) if np.isfinite(iou2).any() else float("nan")
             if not_ok and not mean2 >= accept and self.last_ok is not None:
@@ -454,7 +464,9 @@ class KeyFrames:
             # -- unless it restores a degraded frame's overlap to what good fits reach now: then the
             # tracked pose was the wrong solution (a limb the flow carried astray), not the re-fit
             # (from silhouettes in at least RESTORE_MIN_VIEWS views: two do not pin a limb in depth)
-            restores = degraded and mean2 >= ref - IOU_RESTORE_DROP and mean2 - mean >= IOU_RESTORE_GAIN \
+            restores = degraded and mean2 - mean >= IOU_RESTORE_GAIN \
+                and (mean2 >= ref - IOU_RESTORE_DROP or (not self._has_holes()
+                                                         and mean2 - mean >= IOU_RESTORE_FRACTION * (ref - mean))) \
                 and np.count_nonzero(np.isfinite(iou2)) >= RESTORE_MIN_VIEWS
             local = not_ok or restores or self._largest_move(pose, new_pose) <= \
                 REFIT_MAX_MOVE + REFIT_MOVE_PER_IOU * max(0.0, mean2 - mean)
@@ -467,6 +479,10 @@ class KeyFrames:
                 flags.add("refit")
                 self.refits += 1
             outcome = "accepted" if good else ("improved" if better else "failed")
+            if log.isEnabledFor(logging.DEBUG):
+                log.debug("frame %d: re-fit %s: IoU %.4f -> %.4f (reference %.4f, accept %.4f)%s%s, largest move "
+                          "%.3f m", frame, outcome, mean_before, mean2, ref, accept, ", jump" if jump else "",
+                          "" if local else ", not local", self._largest_move(pose_before, new_pose))
             if good or (not_ok and mean >= accept):   # re-fitted, or confirmed as it is, by the silhouettes
                 if not_ok:
                     flags.add("recovered")
