@@ -96,13 +96,6 @@ LM_MU_MAX = 1e6
 LM_ABS_DAMPING = 1e-6
 #: A stage stops when an accepted step lowers the cost by less than this fraction.
 REL_COST_TOL = 2e-3
-#: A trial step whose largest rotation (rad) and translation (m) are below these moves no model point
-#: by more than about 0.01 mm (at a 1 m lever): the damping is so large that the render cannot change,
-#: and the stage ends instead of raising the damping further (each trial re-renders every view).
-#: (1e-4 saved as many renders but changed the outcome of the no-clip lossy recordings more: 125
-#: against 100 mm summed over six; 1e-5: 104.)
-LM_MIN_STEP_ROT = 1e-5
-LM_MIN_STEP_TRANS = 1e-5
 #: Largest rotation (rad) and translation (m) of any dof in one step.
 MAX_ROT_STEP = 0.3
 MAX_TRANS_STEP = 0.15
@@ -1631,8 +1624,6 @@ class _Fitter:
                     mu *= LM_MU_UP
                     continue
                 step = self._clamp(step, cols, nc)
-                if self._negligible(step, cols, nc):
-                    break
                 delta = np.zeros(self.kin.n)
                 delta[cols] = step[:nc]
                 logf = self.log_factors + step[nc:] if with_body else self.log_factors
@@ -1659,13 +1650,6 @@ class _Fitter:
         self.stages.append(entry)
         log.debug("fit-init: level %d %-5s %2d steps %2d renders cost %.4g -> %.4g", level, stage,
                   entry.iterations, entry.evaluations, entry.cost_start, cost)
-
-    def _negligible(self, step: np.ndarray, cols: np.ndarray, nc: int) -> bool:
-        """Is no dof of the step (pose dofs, and body factors) above LM_MIN_STEP_*?"""
-        rot = self.is_rot[cols]
-        a = np.abs(step[:nc])
-        return bool(np.all(a[rot] < LM_MIN_STEP_ROT) and np.all(a[~rot] < LM_MIN_STEP_TRANS)
-                    and np.all(np.abs(step[nc:]) < LM_MIN_STEP_TRANS))
 
     def _clamp(self, step: np.ndarray, cols: np.ndarray, nc: int) -> np.ndarray:
         """Scale the step so no dof moves more than MAX_*_STEP."""

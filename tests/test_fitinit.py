@@ -568,33 +568,3 @@ def test_group_medians_equal_numpy_median_per_group():
         lowered += bool(np.any(G < 1))
     assert lowered >= 10
 
-
-def test_negligible_steps_are_not_rendered(body, cams, monkeypatch):
-    """An LM stage ends once its damped step is below LM_MIN_STEP_* (such a trial cannot change the
-    render): no trial below it is rendered, fewer renders than raising the damping to LM_MU_MAX, and
-    the same fit to well under a millimetre."""
-    import mvtrack.fitinit as fi
-
-    rng = np.random.default_rng(3)
-    truth = walking_pose(body, rng)
-    views, bgs = render_views(body, cams, truth, rng)
-    masks = masks_of(views, bgs)
-    start = perturbed(truth, rng, 0.03, 4.0)
-    trials = []
-    real_apply = fi.apply_increment
-
-    def recording_apply(b, pose, delta):
-        trials.append(np.abs(delta))
-        return real_apply(b, pose, delta)
-
-    monkeypatch.setattr(fi, "apply_increment", recording_apply)
-    res = fit_pose(cams, body, masks, start, FitOptions.refine())
-    is_rot = np.array([d.startswith("r") for _, d in body.layout.columns])
-    assert trials and all(np.any(t[is_rot] >= fi.LM_MIN_STEP_ROT) or np.any(t[~is_rot] >= fi.LM_MIN_STEP_TRANS)
-                          for t in trials)
-    monkeypatch.setattr(fi, "LM_MIN_STEP_ROT", 0.0)
-    monkeypatch.setattr(fi, "LM_MIN_STEP_TRANS", 0.0)
-    res0 = fit_pose(cams, body, masks, start, FitOptions.refine())
-    assert res.evaluations < res0.evaluations
-    T, T0 = forward_kinematics(body, truth), res0.T_world_part
-    assert abs(mean_joint_error(body, res.T_world_part, T) - mean_joint_error(body, T0, T)) < 5e-4
