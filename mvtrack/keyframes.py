@@ -464,9 +464,10 @@ class KeyFrames:
             # -- unless it restores a degraded frame's overlap to what good fits reach now: then the
             # tracked pose was the wrong solution (a limb the flow carried astray), not the re-fit
             # (from silhouettes in at least RESTORE_MIN_VIEWS views: two do not pin a limb in depth)
-            restores = degraded and mean2 - mean >= IOU_RESTORE_GAIN \
-                and (mean2 >= ref - IOU_RESTORE_DROP or (not self._has_holes()
-                                                         and mean2 - mean >= IOU_RESTORE_FRACTION * (ref - mean))) \
+            # (or, where every view's silhouette is its own, wins back half of the shortfall: motion blur)
+            near_ref = mean2 >= ref - IOU_RESTORE_DROP
+            most_back = not self._has_holes() and mean2 - mean >= IOU_RESTORE_FRACTION * (ref - mean)
+            restores = degraded and mean2 - mean >= IOU_RESTORE_GAIN and (near_ref or most_back) \
                 and np.count_nonzero(np.isfinite(iou2)) >= RESTORE_MIN_VIEWS
             local = not_ok or restores or self._largest_move(pose, new_pose) <= \
                 REFIT_MAX_MOVE + REFIT_MOVE_PER_IOU * max(0.0, mean2 - mean)
