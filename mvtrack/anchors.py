@@ -126,9 +126,10 @@ EDGE_HUBER_PX = 1.0
 
 
 @njit(cache=True, fastmath=True, nogil=True)
-def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, out):
+def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, gain, out):
     """Foreground score per pixel, > 1 is foreground (the colour model of
-    :func:`mvtrack.silhouette.distortion_score` before its median)."""
+    :func:`mvtrack.silhouette.distortion_score` before its median; brightness against the
+    background times ``gain``)."""
     H, W = out.shape
     for v in range(H):
         for u in range(W):
@@ -143,9 +144,10 @@ def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, out):
             d1 = i1 - alpha * b1
             d2 = i2 - alpha * b2
             cd = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            db = (alpha - 1.0) * bnorm[v, u]
+            a = alpha / gain
+            db = (a - 1.0) * (bnorm[v, u] * gain)
             s = cd if cd > db else db
-            if alpha < shadow_min and -db > s:
+            if a < shadow_min and -db > s:
                 s = -db
             out[v, u] = s / thr[v, u]
 
@@ -174,7 +176,7 @@ class ForegroundModel:
         """(H, W, 3) uint8 BGR -> (H, W) uint8 0/1 decision before morphology (that of
         :func:`mvtrack.silhouette.raw_foreground`: the score's 3x3 median, the halo next to the
         boundary dropped)."""
-        from .silhouette import RAYLEIGH_MEDIAN, colour_distortion, suppress_halo
+        from .silhouette import RAYLEIGH_MEDIAN, colour_distortion, global_gain, suppress_halo
 
         opt = self.options
         thr = self.thr
@@ -183,8 +185,9 @@ class ForegroundModel:
             s = max(1.0, float(np.median(cd)) / RAYLEIGH_MEDIAN)
             thr = np.full(self.shape, max(opt.threshold * s, opt.min_difference), np.float32)
         score = np.empty(self.shape, np.float32)
+        gain = global_gain(view, self.mean, opt.gain_tolerance)
         _score_kernel(np.ascontiguousarray(view), self.mean, self.bb, self.bnorm, thr,
-                      np.float32(opt.shadow_min_brightness), score)
+                      np.float32(opt.shadow_min_brightness), np.float32(gain), score)
         if opt.median_px >= 3:
             score = cv2.medianBlur(score, 3 if opt.median_px < 5 else 5)
         return suppress_halo(score, opt).view(np.uint8)

@@ -50,6 +50,10 @@ class SilhouetteOptions:
         min_blob_frac: blobs smaller than this fraction of the image are dropped.
         min_blob_rel: ... and blobs smaller than this fraction of the largest.
         hole_frac: holes smaller than this fraction of the image are filled.
+        gain_tolerance: a frame whose overall brightness differs from the
+            background's by more than this fraction (a camera's automatic
+            exposure or gain, a light turned up) is compared with the background
+            scaled by that gain, see :func:`global_gain` (``inf`` = off).
     """
 
     threshold: float = 3.0
@@ -62,6 +66,7 @@ class SilhouetteOptions:
     min_blob_frac: float = 0.0008
     min_blob_rel: float = 0.02
     hole_frac: float = 0.0006
+    gain_tolerance: float = 0.03
 
 
 #: Image height the kernel sizes in :class:`SilhouetteOptions` refer to.
@@ -133,6 +138,32 @@ def colour_distortion(frame: np.ndarray, bg: np.ndarray) -> tuple[np.ndarray, np
     return alpha, cd
 
 
+#: :func:`global_gain` samples every GAIN_STEP-th pixel in each direction, background pixels at least
+#: GAIN_MIN_BRIGHTNESS bright (the norm of their colour, grey levels: a dark pixel's ratio is noise).
+GAIN_STEP = 4
+GAIN_MIN_BRIGHTNESS = 20.0
+
+
+def global_gain(frame: np.ndarray, bg: np.ndarray, tolerance: float = SilhouetteOptions.gain_tolerance) -> float:
+    """The frame's overall brightness relative to the background: the median brightness ratio
+    ``<I, B> / <B, B>`` over a pixel grid (the subject covers far less than half a view), or 1.0
+    when it is within ``tolerance`` of 1 (sensor noise and compression move it by well under 0.01).
+
+    Args:
+        frame, bg: (H, W, 3) colour images.
+    """
+    if not np.isfinite(tolerance):
+        return 1.0
+    I = np.asarray(frame[::GAIN_STEP, ::GAIN_STEP], np.float32)
+    B = np.asarray(bg[::GAIN_STEP, ::GAIN_STEP], np.float32)
+    bb = np.einsum("hwc,hwc->hw", B, B)
+    ok = bb > GAIN_MIN_BRIGHTNESS ** 2
+    if not ok.any():
+        return 1.0
+    g = float(np.median(np.einsum("hwc,hwc->hw", I, B)[ok] / bb[ok]))
+    return g if abs(g - 1.0) > tolerance and g > 0 else 1.0
+
+
 def distortion_score(frame: np.ndarray, background: Background,
                      options: SilhouetteOptions = SilhouetteOptions()) -> np.ndarray:
     """Per-pixel foreground score: (H, W) float32, > 1 means foreground.
@@ -140,6 +171,8 @@ def distortion_score(frame: np.ndarray, background: Background,
     The largest of the chromaticity distortion, the brightening, and (below
     the shadow brightness) the darkening, each divided by its threshold; then
     a 3x3 median, which removes isolated noise without moving boundaries.
+    Brightness is measured against the background times the frame's
+    :func:`global_gain`.
     """
     if frame.shape[:2] != background.shape:
         raise InputError(f"background is {background.shape[1]}x{background.shape[0]}, "
@@ -151,7 +184,9 @@ def distortion_score(frame: np.ndarray, background: Background,
         # the frame's noise and the (median) background's
         sigma = np.maximum(background.sigma, MIN_NOISE)
     thr = np.maximum(options.threshold * sigma, options.min_difference).astype(np.float32)
-    bnorm = np.linalg.norm(np.asarray(background.mean, np.float32), axis=2)
+    gain = np.float32(global_gain(frame, background.mean, options.gain_tolerance))
+    alpha = alpha / gain            # brightness against the background times the gain
+    bnorm = np.linalg.norm(np.asarray(background.mean, np.float32), axis=2) * gain
     dbright = (alpha - 1.0) * bnorm  # grey levels along the background colour
     score = np.maximum(cd, dbright)
     dark = np.where(alpha < options.shadow_min_brightness, -dbright, 0.0)

@@ -201,6 +201,15 @@ def test_fast_foreground_equals_the_silhouette_module(rng):
     assert box is None and not m1.any() and not clean_mask(specks).any()
 
 
+def test_fast_foreground_equals_the_silhouette_module_under_a_gain(rng):
+    """A brightened frame (automatic exposure): the fast path makes the reference's decision."""
+    model, view, truth = _noisy_scene(rng)
+    bright = np.clip(view.astype(np.float32) * 1.2, 0, 255).astype(np.uint8)
+    fm = A.ForegroundModel(model)
+    assert np.array_equal(fm.mask(bright), foreground_mask(bright, model))
+    assert iou(fm.mask(bright), truth) > 0.95
+
+
 def test_fast_foreground_drops_the_halo_of_lossy_video(rng):
     """The halo that lossy video leaves beside a contrasty subject (a weak copy of its difference, as
     subsampled chroma and ringing make it) is not foreground, in the fast path as in the reference."""

@@ -167,3 +167,27 @@ def test_an_unexplained_silhouette_is_written_degraded(rec, monkeypatch):
     for a, b in zip(out, plain):
         for name in a.parts:
             np.testing.assert_array_equal(a.parts[name], b.parts[name])
+
+
+def test_a_camera_exposure_change_keeps_the_track(rec, monkeypatch):
+    """Every camera's automatic exposure brightens the picture by 15 % over frames 20-24: the
+    background model is compared at the frames' gain, so the silhouettes and the track stay as
+    they were; without the gain the brightened room is foreground everywhere and the track is lost."""
+    import mvtrack.silhouette as S
+
+    bright = replace(rec)
+    frames = []
+    for k, views in enumerate(rec.frames):
+        g = 1.0 + 0.15 * min(1.0, max(0.0, (k - 19) / 5.0))
+        frames.append([np.clip(v.astype(np.float32) * g, 0, 255).astype(np.uint8) for v in views])
+    bright.frames = frames
+    bright.init_T = rec.truth[0].T_array(rec.body)
+    clean = replace(rec)
+    clean.init_T = bright.init_T
+    e_clean = H.run(clean, ON, "clean").joint_mean_mm
+    run = H.run(bright, ON, "exposure")
+    assert all(s == "ok" for s in run.status), run.status
+    assert np.mean(run.joint_mean_mm) < 1.5 * np.mean(e_clean) + 3.0, (np.mean(run.joint_mean_mm), np.mean(e_clean))
+    monkeypatch.setattr(S, "global_gain", lambda *a, **k: 1.0)
+    off = H.run(bright, ON, "no gain")
+    assert sum(s != "ok" for s in off.status) > 10 or np.mean(off.joint_mean_mm) > 3 * np.mean(e_clean)

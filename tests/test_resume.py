@@ -212,14 +212,16 @@ def test_resume_keeps_the_loss_state(tmp_path):
     assert load_state(part, _body(), 0).lost
     assert runner.invoke(main, ["-q", *track_args(cap, part, "--resume", "--no-refit")]).exit_code == 0
     assert lines_of(part) == rows
-    # ... with them (the default) also by the re-fit policy's records: still never ok, and the same
+    # ... with them (the default) also by the re-fit policy's records: not ok until a re-fit recovers
+    # the track (after the resume point here), and the same
     whole, part = tmp_path / "whole_refit.jsonl", tmp_path / "part_refit.jsonl"
     assert runner.invoke(main, ["-q", *track_args(cap, whole)]).exit_code == 0
     rows = lines_of(whole)
     assert all(r["status"] == "ok" for r in rows[:10])
-    assert all(r["status"] != "ok" for r in rows[10:])
+    back = next((k for k in range(10, len(rows)) if rows[k]["status"] == "ok"), len(rows))
+    assert back > 15 and (back == len(rows) or "recovered" in rows[back]["flags"])
     assert all({"after_loss", "refit_failed", "residual_high", "few_equations"} & set(r.get("flags", []))
-               for r in rows[10:])
+               for r in rows[10:back])
     part.write_text("".join(open(whole, encoding="utf-8").read().splitlines(keepends=True)[:15]))
     assert load_state(part, _body(), 0).lost
     assert runner.invoke(main, ["-q", *track_args(cap, part, "--resume")]).exit_code == 0
