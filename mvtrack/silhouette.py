@@ -138,9 +138,10 @@ def colour_distortion(frame: np.ndarray, bg: np.ndarray) -> tuple[np.ndarray, np
     return alpha, cd
 
 
-#: :func:`global_gain` samples every GAIN_STEP-th pixel in each direction, background pixels at least
-#: GAIN_MIN_BRIGHTNESS bright (the norm of their colour, grey levels: a dark pixel's ratio is noise).
-GAIN_STEP = 4
+#: :func:`global_gain` samples every GAIN_STEP-th pixel in each direction (1200 of a 320x240 view:
+#: 0.06 ms), background pixels at least GAIN_MIN_BRIGHTNESS bright (the norm of their colour, grey
+#: levels: a dark pixel's ratio is noise).
+GAIN_STEP = 8
 GAIN_MIN_BRIGHTNESS = 20.0
 
 
