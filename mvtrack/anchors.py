@@ -126,10 +126,9 @@ EDGE_HUBER_PX = 1.0
 
 
 @njit(cache=True, fastmath=True, nogil=True)
-def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, gain, out):
+def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, out):
     """Foreground score per pixel, > 1 is foreground (the colour model of
-    :func:`mvtrack.silhouette.distortion_score` before its median; brightness against the
-    background times ``gain``)."""
+    :func:`mvtrack.silhouette.distortion_score` before its median)."""
     H, W = out.shape
     for v in range(H):
         for u in range(W):
@@ -144,10 +143,9 @@ def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, gain, out):
             d1 = i1 - alpha * b1
             d2 = i2 - alpha * b2
             cd = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            a = alpha / gain
-            db = (a - 1.0) * (bnorm[v, u] * gain)
+            db = (alpha - 1.0) * bnorm[v, u]
             s = cd if cd > db else db
-            if a < shadow_min and -db > s:
+            if alpha < shadow_min and -db > s:
                 s = -db
             out[v, u] = s / thr[v, u]
 
@@ -179,15 +177,20 @@ class ForegroundModel:
         from .silhouette import RAYLEIGH_MEDIAN, colour_distortion, global_gain, suppress_halo
 
         opt = self.options
+        mean, bb, bnorm = self.mean, self.bb, self.bnorm
+        gains = global_gain(view, self.mean, opt.gain_tolerance)
+        if gains is not None:   # the background times the frame's colour gains (exposure, white balance)
+            mean = np.ascontiguousarray(self.mean * gains)
+            bb = (np.einsum("hwc,hwc->hw", mean, mean) + 1.0).astype(np.float32)
+            bnorm = np.linalg.norm(mean, axis=2).astype(np.float32)
         thr = self.thr
         if thr is None:  # a single-frame background: the noise from this image
-            _, cd = colour_distortion(view, self.mean)
+            _, cd = colour_distortion(view, mean)
             s = max(1.0, float(np.median(cd)) / RAYLEIGH_MEDIAN)
             thr = np.full(self.shape, max(opt.threshold * s, opt.min_difference), np.float32)
         score = np.empty(self.shape, np.float32)
-        gain = global_gain(view, self.mean, opt.gain_tolerance)
-        _score_kernel(np.ascontiguousarray(view), self.mean, self.bb, self.bnorm, thr,
-                      np.float32(opt.shadow_min_brightness), np.float32(gain), score)
+        _score_kernel(np.ascontiguousarray(view), mean, bb, bnorm, thr,
+                      np.float32(opt.shadow_min_brightness), score)
         if opt.median_px >= 3:
             score = cv2.medianBlur(score, 3 if opt.median_px < 5 else 5)
         return suppress_halo(score, opt).view(np.uint8)

@@ -50,10 +50,11 @@ class SilhouetteOptions:
         min_blob_frac: blobs smaller than this fraction of the image are dropped.
         min_blob_rel: ... and blobs smaller than this fraction of the largest.
         hole_frac: holes smaller than this fraction of the image are filled.
-        gain_tolerance: a frame whose overall brightness differs from the
+        gain_tolerance: a frame whose overall colour gains differ from the
             background's by more than this fraction (a camera's automatic
-            exposure or gain, a light turned up) is compared with the background
-            scaled by that gain, see :func:`global_gain` (``inf`` = off).
+            exposure, gain or white balance, a light turned up) is compared with
+            the background times those gains, see :func:`global_gain` (``inf`` =
+            off).
     """
 
     threshold: float = 3.0
@@ -139,30 +140,34 @@ def colour_distortion(frame: np.ndarray, bg: np.ndarray) -> tuple[np.ndarray, np
 
 
 #: :func:`global_gain` samples every GAIN_STEP-th pixel in each direction (1200 of a 320x240 view:
-#: 0.06 ms), background pixels at least GAIN_MIN_BRIGHTNESS bright (the norm of their colour, grey
-#: levels: a dark pixel's ratio is noise).
+#: about 0.1 ms), background pixels whose every channel is at least GAIN_MIN_LEVEL (grey levels: a
+#: dark pixel's ratio is noise).
 GAIN_STEP = 8
-GAIN_MIN_BRIGHTNESS = 20.0
+GAIN_MIN_LEVEL = 15.0
 
 
-def global_gain(frame: np.ndarray, bg: np.ndarray, tolerance: float = SilhouetteOptions.gain_tolerance) -> float:
-    """The frame's overall brightness relative to the background: the median brightness ratio
-    ``<I, B> / <B, B>`` over a pixel grid (the subject covers far less than half a view), or 1.0
-    when it is within ``tolerance`` of 1 (sensor noise and compression move it by well under 0.01).
+def global_gain(frame: np.ndarray, bg: np.ndarray, tolerance: float = SilhouetteOptions.gain_tolerance
+                ) -> np.ndarray | None:
+    """The frame's overall colour gains relative to the background: per channel the median ratio
+    ``I_c / B_c`` over a pixel grid (the subject covers far less than half a view; equal gains are
+    an exposure change, unequal ones a white balance's), or None when every gain is within
+    ``tolerance`` of 1 (sensor noise and compression move them by well under 0.01).
 
     Args:
         frame, bg: (H, W, 3) colour images.
+
+    Returns:
+        (3,) float32 gains, or None.
     """
     if not np.isfinite(tolerance):
-        return 1.0
-    I = np.asarray(frame[::GAIN_STEP, ::GAIN_STEP], np.float32)
-    B = np.asarray(bg[::GAIN_STEP, ::GAIN_STEP], np.float32)
-    bb = np.einsum("hwc,hwc->hw", B, B)
-    ok = bb > GAIN_MIN_BRIGHTNESS ** 2
+        return None
+    I = np.asarray(frame[::GAIN_STEP, ::GAIN_STEP], np.float32).reshape(-1, 3)
+    B = np.asarray(bg[::GAIN_STEP, ::GAIN_STEP], np.float32).reshape(-1, 3)
+    ok = np.all(B >= GAIN_MIN_LEVEL, axis=1)
     if not ok.any():
-        return 1.0
-    g = float(np.median(np.einsum("hwc,hwc->hw", I, B)[ok] / bb[ok]))
-    return g if abs(g - 1.0) > tolerance and g > 0 else 1.0
+        return None
+    g = np.median(I[ok] / B[ok], axis=0).astype(np.float32)
+    return g if np.all(g > 0) and float(np.abs(g - 1.0).max()) > tolerance else None
 
 
 def distortion_score(frame: np.ndarray, background: Background,
@@ -172,22 +177,21 @@ def distortion_score(frame: np.ndarray, background: Background,
     The largest of the chromaticity distortion, the brightening, and (below
     the shadow brightness) the darkening, each divided by its threshold; then
     a 3x3 median, which removes isolated noise without moving boundaries.
-    Brightness is measured against the background times the frame's
-    :func:`global_gain`.
+    The background is taken times the frame's :func:`global_gain` (when there is one).
     """
     if frame.shape[:2] != background.shape:
         raise InputError(f"background is {background.shape[1]}x{background.shape[0]}, "
                          f"the frame {frame.shape[1]}x{frame.shape[0]}")
-    alpha, cd = colour_distortion(frame, background.mean)
+    gains = global_gain(frame, background.mean, options.gain_tolerance)
+    mean = background.mean if gains is None else np.asarray(background.mean, np.float32) * gains
+    alpha, cd = colour_distortion(frame, mean)
     if background.sigma is None:
         sigma = max(MIN_NOISE, float(np.median(cd)) / RAYLEIGH_MEDIAN)
     else:
         # the frame's noise and the (median) background's
         sigma = np.maximum(background.sigma, MIN_NOISE)
     thr = np.maximum(options.threshold * sigma, options.min_difference).astype(np.float32)
-    gain = np.float32(global_gain(frame, background.mean, options.gain_tolerance))
-    alpha = alpha / gain            # brightness against the background times the gain
-    bnorm = np.linalg.norm(np.asarray(background.mean, np.float32), axis=2) * gain
+    bnorm = np.linalg.norm(np.asarray(mean, np.float32), axis=2)
     dbright = (alpha - 1.0) * bnorm  # grey levels along the background colour
     score = np.maximum(cd, dbright)
     dark = np.where(alpha < options.shadow_min_brightness, -dbright, 0.0)

@@ -202,12 +202,16 @@ def test_fast_foreground_equals_the_silhouette_module(rng):
 
 
 def test_fast_foreground_equals_the_silhouette_module_under_a_gain(rng):
-    """A brightened frame (automatic exposure): the fast path makes the reference's decision."""
+    """A brightened or recoloured frame (automatic exposure, white balance): the fast path makes the
+    reference's decision, with a background model and with a single background image."""
     model, view, truth = _noisy_scene(rng)
-    bright = np.clip(view.astype(np.float32) * 1.2, 0, 255).astype(np.uint8)
-    fm = A.ForegroundModel(model)
-    assert np.array_equal(fm.mask(bright), foreground_mask(bright, model))
-    assert iou(fm.mask(bright), truth) > 0.95
+    for gains in ((1.2, 1.2, 1.2), (1.1, 1.0, 0.92)):
+        changed = np.clip(view.astype(np.float32) * np.float32(gains), 0, 255).astype(np.uint8)
+        fm = A.ForegroundModel(model)
+        assert np.array_equal(fm.mask(changed), foreground_mask(changed, model))
+        assert iou(fm.mask(changed), truth) > 0.95
+        single = Background(model.mean, None)
+        assert np.array_equal(A.ForegroundModel(single).mask(changed), foreground_mask(changed, single))
 
 
 def test_fast_foreground_drops_the_halo_of_lossy_video(rng):

@@ -188,6 +188,6 @@ def test_a_camera_exposure_change_keeps_the_track(rec, monkeypatch):
     run = H.run(bright, ON, "exposure")
     assert all(s == "ok" for s in run.status), run.status
     assert np.mean(run.joint_mean_mm) < 1.5 * np.mean(e_clean) + 3.0, (np.mean(run.joint_mean_mm), np.mean(e_clean))
-    monkeypatch.setattr(S, "global_gain", lambda *a, **k: 1.0)
+    monkeypatch.setattr(S, "global_gain", lambda *a, **k: None)
     off = H.run(bright, ON, "no gain")
     assert sum(s != "ok" for s in off.status) > 10 or np.mean(off.joint_mean_mm) > 3 * np.mean(e_clean)

@@ -155,24 +155,25 @@ def test_iou():
     assert iou(a, b) == pytest.approx(4 / 12)
 
 
-@pytest.mark.parametrize("gain", [1.25, 0.8])
-def test_a_global_brightness_change_is_not_foreground(rng, gain):
-    """A camera's automatic exposure brightens or darkens the whole frame: the subject alone is
-    foreground, as in the unchanged frame (without the gain a brightened background is all foreground)."""
+@pytest.mark.parametrize("gains", [(1.25, 1.25, 1.25), (0.8, 0.8, 0.8), (1.1, 1.0, 0.9)])
+def test_a_global_colour_change_is_not_foreground(rng, gains):
+    """A camera's automatic exposure (equal gains) or white balance (unequal ones) changes the whole
+    frame: the subject alone is foreground, as in the unchanged frame (without the gains a
+    brightened or recoloured background is foreground nearly everywhere)."""
     from mvtrack.silhouette import global_gain
 
     bg = textured_background(rng, 0.0)
     truth = person_mask()
     frame = frame_with(bg, truth, (40, 200, 90), rng, 2.0)
-    model = Background(bg.astype(np.float32))
-    changed = np.clip(frame.astype(np.float32) * gain, 0, 255).astype(np.uint8)
-    assert global_gain(changed, model.mean) == pytest.approx(gain, rel=0.01)
-    assert global_gain(frame, model.mean) == 1.0                     # within the tolerance: none
+    model = Background(bg.astype(np.float32), np.full((H, W), 2.0, np.float32))   # a clip's: noise 2
+    changed = np.clip(frame.astype(np.float32) * np.float32(gains), 0, 255).astype(np.uint8)
+    np.testing.assert_allclose(global_gain(changed, model.mean), gains, rtol=0.01)
+    assert global_gain(frame, model.mean) is None                    # within the tolerance: none
     m = foreground_mask(changed, model)
     assert iou(m, truth) > 0.95
-    if gain > 1:   # (darkening alone is a shadow to the colour model, gain or not)
+    if max(gains) > 1:   # (an equal darkening alone is a shadow to the colour model, gain or not)
         off = foreground_mask(changed, model, SilhouetteOptions(gain_tolerance=np.inf))
-        assert off[~truth].mean() > 0.5                              # foreground everywhere
+        assert off[~truth].mean() > 0.5
 
 
 def test_global_gain_is_the_background_s_not_the_subject_s(rng):
@@ -183,5 +184,5 @@ def test_global_gain_is_the_background_s_not_the_subject_s(rng):
     big = np.zeros((H, W), bool)
     big[:, : W // 3] = True
     frame = frame_with(bg, big, (250, 250, 250), rng, 2.0)
-    assert global_gain(frame, bg) == 1.0
-    assert global_gain(np.clip(frame * 1.1, 0, 255), bg) == pytest.approx(1.1, rel=0.01)
+    assert global_gain(frame, bg) is None
+    np.testing.assert_allclose(global_gain(np.clip(frame * 1.1, 0, 255), bg), 1.1, rtol=0.01)
