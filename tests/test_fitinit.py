@@ -568,3 +568,17 @@ def test_group_medians_equal_numpy_median_per_group():
         lowered += bool(np.any(G < 1))
     assert lowered >= 10
 
+
+
+def test_cli_fit_init_warns_of_a_body_that_does_not_match(recording, tmp_path):
+    """Fitting the 1.60 m body to the default body's recording: the fit ends well below what a
+    matching body reaches, and fit-init says so (with the remedy); a matching body says nothing."""
+    rec, _ = recording
+    args = ["fit-init", rec / "rig.yaml", rec / "video.avi", "--guess", rec / "guess.yaml",
+            "--background", rec / "background.avi", "-o", tmp_path / "init.jsonl"]
+    small = run_cli(args + ["--body", "configs/body_small.yaml"])
+    assert small.exit_code == 0, small.output
+    text = small.output + (small.stderr if small.stderr_bytes is not None else "")
+    assert "the body may not match the subject's size (--fit-body BODY_OUT.yaml fits it" in text
+    same = run_cli(args + ["--body", "configs/body_default.yaml"])
+    assert "may not match" not in same.output + (same.stderr if same.stderr_bytes is not None else "")

@@ -19,6 +19,11 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 MEDIAN_SCAN_FRAMES = 300
 #: A mean IoU after the fit below this marks the pose ``poor_fit`` (and warns).
 MIN_GOOD_IOU = 0.7
+#: ... below this (without --fit-body) warns that the body may not match the subject. Measured on
+#: simulated kicks fitted with the default body: a subject with its own body file 0.92-0.97; one
+#: 1.90 m tall and 15 % thicker 0.80, one 1.60 m and 10 % thinner 0.75 (legs crossed); the same two
+#: with --fit-body 0.94 and 0.84.
+MIN_BODY_MATCH_IOU = 0.85
 
 
 def _is_image(path: str) -> bool:
@@ -234,6 +239,10 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
     if status != "ok":
         log.warning("poor fit: mean silhouette IoU %.2f < %.2f (check the overlays and the guess)",
                     float(np.mean(res.iou_after)), MIN_GOOD_IOU)
+    elif fit_body_path is None and float(np.mean(res.iou_after)) < MIN_BODY_MATCH_IOU:
+        log.warning("mean silhouette IoU %.2f < %.2f: the body may not match the subject's size "
+                    "(--fit-body BODY_OUT.yaml fits it; check the overlays)", float(np.mean(res.iou_after)),
+                    MIN_BODY_MATCH_IOU)
     report = {"frame": frame, "status": status, "seconds": round(res.seconds, 3),
               "views": {c.name: {"iou_before": round(float(b), 4), "iou_after": round(float(a), 4)}
                         for c, b, a in zip(cams, res.iou_before, res.iou_after)},
