@@ -115,6 +115,8 @@ BODY_RATIO_PRIOR_WEIGHT = 1000.0
 #: fit_body adds a ``body`` stage at this many of the finest levels (measured: 3 untangled the legs of a
 #: subject smaller than the model, 17 against 28 mm on frame 0, but was worse on 4 of 6 others).
 BODY_LEVELS = 2
+#: ... and at a coarser level too when the fit there ends below this mean IoU (0 = never).
+BODY_EARLY_IOU = 0.85
 #: Prior on every non-root joint's rotation away from rest, ``JOINT_PRIOR / 2 *
 #: sum(c_k w_k^2)`` for the local rotation vector ``w`` (rad), in units of the
 #: full-resolution silhouette cost (divided by 4 per pyramid level). It only
@@ -1724,6 +1726,13 @@ def fit_pose(cameras: Sequence[Camera], body: Body, masks: Sequence[np.ndarray],
         for stage in stages:
             fitter.run_stage(level, lviews, stage, int(options.iterations.get(stage, DEFAULT_ITERATIONS["all"])),
                              float(scale_px))
+        if options.fit_body and "body" not in stages and BODY_EARLY_IOU > 0:
+            # a model far from the subject's size: its limbs find the wrong silhouettes before the finer
+            # levels' body stages run (a too-large model crosses its legs); adapt the size here already
+            iou_now = float(np.mean(silhouette_iou(render_labels(fitter.body, cameras, fitter.pose), fitter.masks)))
+            if iou_now < BODY_EARLY_IOU:
+                fitter.run_stage(level, lviews, "body", int(options.iterations.get("body", DEFAULT_ITERATIONS["body"])),
+                                 float(scale_px))
     labels_after = render_labels(fitter.body, cameras, fitter.pose)
     factors = fitter.factors() if options.fit_body else {}
     return FitResult(pose=fitter.pose, T_world_part=forward_kinematics(fitter.body, fitter.pose),

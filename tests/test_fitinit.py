@@ -582,3 +582,29 @@ def test_cli_fit_init_warns_of_a_body_that_does_not_match(recording, tmp_path):
     assert "the body may not match the subject's size (--fit-body BODY_OUT.yaml fits it" in text
     same = run_cli(args + ["--body", "configs/body_default.yaml"])
     assert "may not match" not in same.output + (same.stderr if same.stderr_bytes is not None else "")
+
+
+def test_a_model_far_from_the_subject_s_size_is_resized_at_the_coarse_level(body, cams):
+    """A subject 10 % smaller and thinner than the model: the coarse level ends below BODY_EARLY_IOU,
+    so the body stage runs there already, and the fit recovers the size; a subject of the model's
+    own size gets no coarse body stage."""
+    import mvtrack.fitinit as fi
+
+    true_body = scale_body(body, 0.9, {}, girth=0.9)
+    rng = np.random.default_rng(4)
+    truth = walking_pose(true_body, rng)
+    views, bgs = render_views(true_body, cams, truth, rng)
+    res = fit_pose(cams, body, masks_of(views, bgs), perturbed(truth, rng, 0.05, 5.0), FitOptions(fit_body=True),
+                   views=views)
+    coarse = max(FitOptions().levels)
+    assert any(s.level == coarse and s.stage == "body" for s in res.stages)
+    assert res.body_factors["scale"] == pytest.approx(0.9, abs=0.03)
+    assert res.body_factors["girth"] == pytest.approx(0.9, abs=0.04)
+    T_true = forward_kinematics(true_body, truth)
+    assert mean_joint_error(res.body, res.T_world_part, T_true, true_body) < 0.015
+    truth2 = walking_pose(body, np.random.default_rng(0))
+    v2, b2 = render_views(body, cams, truth2, np.random.default_rng(0))
+    res2 = fit_pose(cams, body, masks_of(v2, b2), perturbed(truth2, np.random.default_rng(1), 0.05, 5.0),
+                    FitOptions(fit_body=True), views=v2)
+    assert not any(s.level == coarse and s.stage == "body" for s in res2.stages)
+    assert fi.BODY_EARLY_IOU > 0
