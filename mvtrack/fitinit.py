@@ -1567,7 +1567,8 @@ class _Fitter:
         renderer = _make_renderer(self.body, lcams, self.cull_back)
         prior_w = BODY_PRIOR_WEIGHT / 4.0**level
         # the body factors' prior: logf^T Q logf (each factor towards 1, a limb's segments together)
-        Q = prior_w * np.eye(len(self.log_factors)) + BODY_RATIO_PRIOR_WEIGHT / 4.0**level * self.ratio_D.T @ self.ratio_D
+        Q = prior_w * np.eye(len(self.log_factors)) \
+            + BODY_RATIO_PRIOR_WEIGHT / 4.0**level * (self.ratio_D.T @ self.ratio_D)
         joint_w = opt.joint_prior / 4.0**level
         limit_w = (opt.joint_limit_weight / opt.joint_prior) if opt.joint_prior > 0 else 0.0
         n_groups = len(lviews) * self.P
@@ -1729,10 +1730,10 @@ def fit_pose(cameras: Sequence[Camera], body: Body, masks: Sequence[np.ndarray],
         if options.fit_body and "body" not in stages and BODY_EARLY_IOU > 0:
             # a model far from the subject's size: its limbs find the wrong silhouettes before the finer
             # levels' body stages run (a too-large model crosses its legs); adapt the size here already
-            iou_now = float(np.mean(silhouette_iou(render_labels(fitter.body, cameras, fitter.pose), fitter.masks)))
-            if iou_now < BODY_EARLY_IOU:
-                fitter.run_stage(level, lviews, "body", int(options.iterations.get("body", DEFAULT_ITERATIONS["body"])),
-                                 float(scale_px))
+            labels_now = render_labels(fitter.body, cameras, fitter.pose)
+            if float(np.mean(silhouette_iou(labels_now, fitter.masks))) < BODY_EARLY_IOU:
+                fitter.run_stage(level, lviews, "body",
+                                 int(options.iterations.get("body", DEFAULT_ITERATIONS["body"])), float(scale_px))
     labels_after = render_labels(fitter.body, cameras, fitter.pose)
     factors = fitter.factors() if options.fit_body else {}
     return FitResult(pose=fitter.pose, T_world_part=forward_kinematics(fitter.body, fitter.pose),
