@@ -157,7 +157,8 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
             if not isinstance(r, (int, float)) or isinstance(r, bool):
                 raise InputError(f"{path}: line {n + 1}: cannot resume: no residual (not a track output)")
             history.append(float(r))
-        recent.append((policy_status(f.status), list(f.extra.get("flags", []) or []), dict(f.extra.get("terms", {}) or {})))
+        recent.append((policy_status(f.status), list(f.extra.get("flags", []) or []),
+                       dict(f.extra.get("terms", {}) or {})))
         prev, last = last, f
         n += 1
     if last is None:
