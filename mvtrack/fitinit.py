@@ -70,6 +70,9 @@ from .silhouette import iou, signed_distance
 log = logging.getLogger(__name__)
 
 # ---- tuning constants ---------------------------------------------------------
+#: Outline and coverage terms by the numba kernels of :mod:`mvtrack.fitterms` (False: the numpy
+#: reference, :func:`_silhouette_terms`).
+FAST_TERMS = True
 #: Pyramid levels used by default, coarsest first (0 = full resolution, k = 1/2^k).
 DEFAULT_LEVELS = (2, 1, 0)
 #: Cauchy scale of the silhouette residuals (pixels of the level being fitted), by
@@ -837,15 +840,16 @@ def _view_terms(i: int, lv: _LevelView, labels: np.ndarray, depth: np.ndarray, n
     border = (y0 == 0, y1 == H, x0 == 0, x1 == W)
     labels_c, depth_c = labels[roi], depth[roi]
     model = full_model[roi]
-    chunks = _silhouette_terms(cam, model, labels_c, depth_c, lv.fg[roi], lv.sdf[roi], lv.sdf_gx[roi],
-                               lv.sdf_gy[roi], options.outline_weight, options.coverage_weight, scale_px,
-                               (x0, y0), border)
+    terms = _silhouette_terms
+    if FAST_TERMS:
+        from .fitterms import silhouette_terms as terms
+    chunks = terms(cam, model, labels_c, depth_c, lv.fg[roi], lv.sdf[roi], lv.sdf_gx[roi],
+                   lv.sdf_gy[roi], options.outline_weight, options.coverage_weight, scale_px, (x0, y0), border)
     # colour classes: the same terms per group of similarly coloured parts
     for cls in lv.classes:
         region = cls.part_lut[labels_c]
-        chunks += _silhouette_terms(cam, region, labels_c, depth_c, cls.fg[roi], cls.sdf[roi], cls.sdf_gx[roi],
-                                    cls.sdf_gy[roi], options.colour_weight, options.colour_weight, scale_px,
-                                    (x0, y0), border)
+        chunks += terms(cam, region, labels_c, depth_c, cls.fg[roi], cls.sdf[roi], cls.sdf_gx[roi],
+                        cls.sdf_gy[roi], options.colour_weight, options.colour_weight, scale_px, (x0, y0), border)
     # edges: occluding contours inside the silhouette against image edges
     if use_edges and lv.edge_dt is not None:
         lab = labels.astype(np.int32)            # full view (the box above is for the silhouettes)
