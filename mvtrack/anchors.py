@@ -44,6 +44,7 @@ Pure computation on arrays (numba kernels); the tracker owns the loop.
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass
 from typing import Sequence
@@ -90,6 +91,9 @@ SIL_INSIDE_CUT_PX = 6.0
 COVERAGE_CUT_PX = 8.0
 #: Frames sampled for a temporal-median background (:func:`backgrounds_from_video`).
 BACKGROUND_SAMPLES = 15
+#: Captures decoding the samples at once (each a run of consecutive samples, in its own thread): the
+#: start-up of ``mvtrack track`` waits for the background while the other core is mostly idle.
+BACKGROUND_DECODERS = min(2, os.cpu_count() or 1)
 #: Renders kept by :class:`CachedRenderer`.
 RENDER_CACHE = 2
 #: The outline is re-extracted from a render at the current estimate at the start of the finest
@@ -300,6 +304,21 @@ class SilhouetteFrame:
             d = cv2.dilate(self.mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
             self._dilated = d
         return d
+
+
+@njit(cache=True, nogil=True)
+def _gate_kernel(uv_ref, weight, keep, s):
+    """Zero the weight of each point whose level-0 pixel (level coordinates ``uv_ref`` (N, 2) scaled
+    by ``s``, rounded, clamped to the image) is not in ``keep`` (H, W); returns how many."""
+    H, W = keep.shape
+    n = 0
+    for i in range(uv_ref.shape[0]):
+        u = min(max(np.int64(np.rint((uv_ref[i, 0] + 0.5) * s - 0.5)), 0), W - 1)
+        v = min(max(np.int64(np.rint((uv_ref[i, 1] + 0.5) * s - 0.5)), 0), H - 1)
+        if not keep[v, u]:
+            weight[i] = 0.0
+            n += 1
+    return n
 
 
 def silhouette_frame(mask: np.ndarray, levels: int, box=None) -> SilhouetteFrame:
@@ -931,6 +950,8 @@ class Anchors:
                 cview = np.repeat(view[:, :, None], 3, axis=2) if view.ndim == 2 else view  # grey: no colour model
                 mask, box = clean_roi(fg.raw(cview), fg.options, SIL_BAND_PX)
                 frame = silhouette_frame(mask, self.levels if self.silhouette_on else 0, box)
+                if FLOW_GATE:
+                    frame.dilated  # noqa: B018 -- the flow gate's mask, grown here in the reader thread
             else:
                 frame = SilhouetteFrame(None, [])
             if self.edges_on:
@@ -1039,17 +1060,9 @@ class Anchors:
             keep = ref[vi].dilated
             if self.holes is not None and self.holes[vi] is not None:
                 keep = keep | self.holes[vi]   # no information there: the flow decides
-            H, W = keep.shape
             for lev, p in enumerate(per):
-                if p.n == 0:
-                    continue
-                s = 2**lev
-                u = np.clip(np.rint((p.uv_ref[:, 0] + 0.5) * s - 0.5).astype(np.int64), 0, W - 1)
-                v = np.clip(np.rint((p.uv_ref[:, 1] + 0.5) * s - 0.5).astype(np.int64), 0, H - 1)
-                off = ~keep[v, u]
-                if off.any():
-                    p.weight[off] = 0.0
-                    n += int(off.sum())
+                if p.n:
+                    n += _gate_kernel(p.uv_ref, p.weight, keep, float(2**lev))
         return n
 
     def _buf(self, key, n):
@@ -1238,14 +1251,33 @@ def foreground_models(backgrounds: Sequence[Background], undistorters=None,
     return out
 
 
+def _read_split(rig, paths, indices, stop=None, parts: int | None = None) -> list:
+    """:func:`mvtrack.video.read_frames_at` of ``indices`` split into ``parts`` runs of consecutive samples,
+    each decoded on its own capture in its own thread (OpenCV decodes without the GIL): the same
+    frames in the same order (each run starts with the seek that defines its first frame)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from .video import read_frames_at
+
+    indices = [int(i) for i in indices]
+    parts = min(BACKGROUND_DECODERS if parts is None else parts, len(indices))
+    if parts <= 1:
+        return read_frames_at(rig, paths, indices, stop=stop)
+    bounds = np.linspace(0, len(indices), parts + 1).round().astype(int)
+    runs = [indices[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    with ThreadPoolExecutor(max_workers=len(runs), thread_name_prefix="mvtrack-bg") as pool:
+        results = list(pool.map(lambda run: read_frames_at(rig, paths, run, stop=stop), runs))
+    return [item for res in results for item in res]
+
+
 def backgrounds_from_video(rig, paths, n_samples: int | None = None, max_scan: int = 300,
                            stop=None) -> list[Background]:
     """Per camera temporal-median background of frames sampled evenly across the video(s).
 
     Each sample is the frame a seek to it reads (:func:`mvtrack.video.read_frames_at`: samples
     close together are reached by decoding forward on one capture, which costs less than
-    OpenCV's seeks; the video is not decoded twice); a sample that cannot be read (a video
-    that ends early) is skipped. The median needs the subject to move
+    OpenCV's seeks; the video is not decoded twice; :data:`BACKGROUND_DECODERS` captures decode
+    runs of the samples at once); a sample that cannot be read (a video that ends early) is skipped. The median needs the subject to move
     away from every pixel in most samples: for a subject that stays in one place, record
     and give a clip of the empty scene instead.
 
@@ -1280,7 +1312,7 @@ def backgrounds_from_video(rig, paths, n_samples: int | None = None, max_scan: i
         frames = [frames[i] for i in sample_indices(len(frames), k)]
     else:
         src.close()
-        frames = [views for _, views in read_frames_at(rig, paths, sample_indices(n, k), stop=stop)]
+        frames = [views for _, views in _read_split(rig, paths, sample_indices(n, k), stop)]
     if stop is not None and stop.is_set():
         return []
     if not frames:

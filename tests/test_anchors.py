@@ -351,3 +351,21 @@ def test_the_trackers_masks_drop_the_halo_on_lossy_video_only(body, rng):
     m_lossless = lossless.anchors.foreground[0].mask(view)
     assert iou(m_lossy, truth) > 0.97 and np.count_nonzero(m_lossy & ~truth) < 40
     assert np.count_nonzero(m_lossless & ~truth) >= 300
+
+
+def test_flow_gate_kernel_equals_the_numpy_rounding(rng):
+    """The flow gate (numba): a point is gated where its level-0 pixel is off the grown mask."""
+    H, W = 60, 80
+    keep = rng.random((H, W)) < 0.6
+    for lev in range(3):
+        s = 2**lev
+        uv = rng.uniform(-3, [W / s + 3, H / s + 3], size=(500, 2))   # off the image too: clamped
+        uv[:50] = np.round(uv[:50] * 2) / 2                          # pixel centres and halves: ties
+        weight = rng.random(500) + 0.1
+        u = np.clip(np.rint((uv[:, 0] + 0.5) * s - 0.5).astype(np.int64), 0, W - 1)
+        v = np.clip(np.rint((uv[:, 1] + 0.5) * s - 0.5).astype(np.int64), 0, H - 1)
+        off = ~keep[v, u]
+        want = np.where(off, 0.0, weight)
+        n = A._gate_kernel(uv, weight, keep, float(s))
+        assert n == int(off.sum()) > 0
+        np.testing.assert_array_equal(weight, want)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from mvtrack import body as body_mod
-from mvtrack.anchors import backgrounds_from_video
+from mvtrack.anchors import _read_split, backgrounds_from_video
 from mvtrack.body import default_body_path, load_body, parse_body, write_body
 from mvtrack.errors import VideoError
 from mvtrack.render import _meshes_are_closed
@@ -212,6 +212,16 @@ def test_read_frames_at_stop_and_order(video):
     assert read_frames_at(rig, path, [0, 10], stop=stop) == []
     with pytest.raises(ValueError, match="increasing"):
         read_frames_at(rig, path, [10, 5])
+
+
+@pytest.mark.parametrize("parts", [1, 2, 3])
+def test_split_reading_equals_seeking(video, parts):
+    """The background's samples read in runs on parallel captures: the same frames, in order."""
+    rig, path = video
+    indices = sample_indices(90, 15) + [95]                   # one past the end: left out
+    got = _read_split(rig, [path], indices, parts=parts)
+    _equal(got, _seek_frames(rig, path, indices))
+    assert [i for i, _ in got] == [i for i in indices if i < 90]
 
 
 def test_backgrounds_from_video_equal_the_seeking_method(video):

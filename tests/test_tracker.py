@@ -318,3 +318,25 @@ def test_simulated_pitch_with_a_background_clip(simulated):
     s = _cli_track_eval(folder, "poses_bg.jsonl", "--background", str(folder / "background.avi"))
     assert s["frames"] == 91 and s["lost_frames"] == 0, s
     assert s["joint_mean_mm"] < 10 and s["marker_mean_mm"] < 15, s
+
+
+def test_view_pyramid_equals_the_in_place_fill(rng):
+    """The reader thread's pyramid (tracker.view_pyramid) is the one ViewImages.fill builds."""
+    from mvtrack.camera import Camera
+    from mvtrack.errors import InputError
+    from mvtrack.tracker import ViewImages, view_pyramid
+
+    cam = Camera("c", (96, 72), K=np.array([[90.0, 0, 47.5], [0, 90.0, 35.5], [0, 0, 1]]))
+    grey = (rng.random((72, 96)) * 255).astype(np.float32)
+    vi = ViewImages(cam, 3)
+    vi.fill(grey)
+    stacks, std = view_pyramid(grey, 3)
+    assert std == vi.std
+    assert [s.shape for s in stacks] == [(72, 96, 3), (36, 48, 3), (18, 24, 3)]
+    for a, b in zip(stacks, vi.stacks):
+        np.testing.assert_array_equal(a, b)
+    other = ViewImages(cam, 3)
+    other.assign(stacks, std)
+    assert other.stacks is stacks
+    with pytest.raises(InputError, match="view pyramid: expected levels"):
+        other.assign(stacks[:2], std)
