@@ -13,8 +13,9 @@ version spent most of its 0.5 ms a view on the calls between its array
 operations.
 
 Compiled without ``fastmath``: the arithmetic is the reference's, operation for
-operation (the projection's 3x3 products may round differently from BLAS in the
-last bit).
+operation, and the rotations into world axes are the reference's own numpy
+products, so the results are equal bit for bit (a re-fit's outcome can hinge on
+the last bit: long runs are chaotic).
 """
 
 from __future__ import annotations
@@ -80,62 +81,61 @@ def region_pixels(model, fg, top, bottom, left, right):
 
 
 @njit(cache=True, nogil=True)
-def _point(K, R, t, u, v, z, p_world, g_img_u, g_img_v, g_world, i):
-    """Pixel ``(u, v)`` at depth ``z`` -> world point; image gradient -> world gradient (row i)."""
+def _point(K, u, v, z, g_img_u, g_img_v, p_cam, g_cam, i):
+    """Pixel ``(u, v)`` at depth ``z`` -> camera point; image gradient -> camera-frame gradient
+    (row i; the reference's operations in its order, see :func:`mvtrack.fitinit._world_gradient`)."""
     y = (v - K[1, 2]) / K[1, 1]
     x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
     pc0 = x * z
     pc1 = y * z
-    pc2 = z
-    for a in range(3):
-        p_world[i, a] = pc0 * R[a, 0] + pc1 * R[a, 1] + pc2 * R[a, 2] + t[a]
-    iz = 1.0 / pc2
+    p_cam[i, 0] = pc0
+    p_cam[i, 1] = pc1
+    p_cam[i, 2] = z
+    iz = 1.0 / z
     xn = pc0 * iz
     yn = pc1 * iz
-    g0 = g_img_u * K[0, 0] * iz
-    g1 = (g_img_u * K[0, 1] + g_img_v * K[1, 1]) * iz
-    g2 = -(g_img_u * (K[0, 0] * xn + K[0, 1] * yn) + g_img_v * K[1, 1] * yn) * iz
-    for a in range(3):
-        g_world[i, a] = g0 * R[a, 0] + g1 * R[a, 1] + g2 * R[a, 2]
+    g_cam[i, 0] = g_img_u * K[0, 0] * iz
+    g_cam[i, 1] = (g_img_u * K[0, 1] + g_img_v * K[1, 1]) * iz
+    g_cam[i, 2] = -(g_img_u * (K[0, 0] * xn + K[0, 1] * yn) + g_img_v * K[1, 1] * yn) * iz
 
 
 @njit(cache=True, nogil=True)
-def outline_rows(vv, uu, labels, depth, sdf, sdf_gx, sdf_gy, K, R, t, u0, v0):
+def outline_rows(vv, uu, labels, depth, sdf, sdf_gx, sdf_gy, K, u0, v0):
     """Outline residuals of the pixels ``(vv, uu)`` of the box at offset ``(u0, v0)``.
 
     Returns:
-        ``(r (N,), part (N,), p_world (N, 3), g_world (N, 3))``: ``sdf + 1/2``, the part
-        index (label - 1), the back-projected point and ``d r / d p_world``.
+        ``(r (N,), part (N,), p_cam (N, 3), g_cam (N, 3))``: ``sdf + 1/2``, the part index
+        (label - 1), the back-projected point and ``d r / d p_cam``, in camera coordinates.
     """
     n = len(vv)
     r = np.empty(n)
     part = np.empty(n, np.int64)
-    p_world = np.empty((n, 3))
-    g_world = np.empty((n, 3))
+    p_cam = np.empty((n, 3))
+    g_cam = np.empty((n, 3))
     for i in range(n):
         y, x = vv[i], uu[i]
         part[i] = np.int64(labels[y, x]) - 1
         r[i] = np.float64(sdf[y, x]) + 0.5
-        _point(K, R, t, np.float64(x + u0), np.float64(y + v0), np.float64(depth[y, x]), p_world,
-               np.float64(sdf_gx[y, x]), np.float64(sdf_gy[y, x]), g_world, i)
-    return r, part, p_world, g_world
+        _point(K, np.float64(x + u0), np.float64(y + v0), np.float64(depth[y, x]),
+               np.float64(sdf_gx[y, x]), np.float64(sdf_gy[y, x]), p_cam, g_cam, i)
+    return r, part, p_cam, g_cam
 
 
 @njit(cache=True, nogil=True)
-def coverage_rows(qv, qu, lab, mv, mu, labels, depth, K, R, t, u0, v0):
+def coverage_rows(qv, qu, lab, mv, mu, labels, depth, K, u0, v0):
     """Coverage residuals of the uncovered pixels ``(qv, qu)``: the distance to the nearest
     region pixel (``lab``: OpenCV's pixel labels of the distance transform of the region's
     complement, label k = the k-th region pixel ``(mv, mu)`` in raster order), whose point
     moves towards the pixel.
 
     Returns:
-        ``(dist (N,), part (N,), p_world (N, 3), g_world (N, 3))``.
+        ``(dist (N,), part (N,), p_cam (N, 3), g_cam (N, 3))``.
     """
     n = len(qv)
     dist = np.empty(n)
     part = np.empty(n, np.int64)
-    p_world = np.empty((n, 3))
-    g_world = np.empty((n, 3))
+    p_cam = np.empty((n, 3))
+    g_cam = np.empty((n, 3))
     for i in range(n):
         k = np.int64(lab[qv[i], qu[i]]) - 1
         y, x = mv[k], mu[k]
@@ -145,9 +145,9 @@ def coverage_rows(qv, qu, lab, mv, mu, labels, depth, K, R, t, u0, v0):
         dist[i] = dd
         s = max(dd, 1e-9)
         part[i] = np.int64(labels[y, x]) - 1
-        _point(K, R, t, np.float64(x + u0), np.float64(y + v0), np.float64(depth[y, x]), p_world,
-               -(d0 / s), -(d1 / s), g_world, i)
-    return dist, part, p_world, g_world
+        _point(K, np.float64(x + u0), np.float64(y + v0), np.float64(depth[y, x]), -(d0 / s), -(d1 / s),
+               p_cam, g_cam, i)
+    return dist, part, p_cam, g_cam
 
 
 def silhouette_terms(cam, model: np.ndarray, labels: np.ndarray, depth: np.ndarray, fg: np.ndarray,
@@ -160,19 +160,19 @@ def silhouette_terms(cam, model: np.ndarray, labels: np.ndarray, depth: np.ndarr
 
     u0, v0 = offset
     K = np.ascontiguousarray(cam.K, float)
-    R = np.ascontiguousarray(cam.R_world_cam, float)
-    t = np.ascontiguousarray(cam.t_world_cam, float)
+    R = cam.R_world_cam
     ov, ou, qv, qu, mv, mu = region_pixels(model, fg, *border)
     chunks = []
     if len(ou) and outline_weight > 0:
         idx, sw = _stride_sample(len(ou), fitinit.MAX_OUTLINE_PER_VIEW)
-        r, part, pw, gw = outline_rows(ov[idx], ou[idx], labels, depth, sdf, sdf_gx, sdf_gy, K, R, t, u0, v0)
-        chunks.append((r, np.full(len(r), outline_weight * sw), part, pw, gw, np.full(len(r), scale_px)))
+        r, part, pc, gc = outline_rows(ov[idx], ou[idx], labels, depth, sdf, sdf_gx, sdf_gy, K, u0, v0)
+        chunks.append((r, np.full(len(r), outline_weight * sw), part, cam.cam_to_world(pc), gc @ R.T,
+                       np.full(len(r), scale_px)))
     if len(qu) and len(mu) and coverage_weight > 0:
         idx, sw = _stride_sample(len(qu), fitinit.MAX_COVERAGE_PER_VIEW)
         _, lab = cv2.distanceTransformWithLabels((~model).astype(np.uint8), cv2.DIST_L2, 5,
                                                  labelType=cv2.DIST_LABEL_PIXEL)
-        dist, part, pw, gw = coverage_rows(qv[idx], qu[idx], lab, mv, mu, labels, depth, K, R, t, u0, v0)
-        chunks.append((dist, np.full(len(dist), coverage_weight * sw), part, pw, gw,
+        dist, part, pc, gc = coverage_rows(qv[idx], qu[idx], lab, mv, mu, labels, depth, K, u0, v0)
+        chunks.append((dist, np.full(len(dist), coverage_weight * sw), part, cam.cam_to_world(pc), gc @ R.T,
                        np.full(len(dist), scale_px)))
     return chunks

@@ -1,4 +1,4 @@
-"""The numba outline and coverage terms (mvtrack.fitterms) against fit-init's numpy reference."""
+"""The numba outline and coverage terms (mvtrack.fitterms) against fit-init's numpy reference: equal."""
 
 from __future__ import annotations
 
@@ -14,11 +14,6 @@ from mvtrack.kinematics import Pose, forward_kinematics, rest_pose
 from mvtrack.render import Renderer
 from mvtrack.rotations import exp_so3
 from mvtrack.silhouette import signed_distance
-
-#: Relative tolerance of the float outputs (the projection's 3x3 products may round differently
-#: from BLAS in the last bit; measured differences are below 2e-15).
-RTOL = 1e-12
-
 
 def _reference_pixels(model, fg, border):
     er = cv2.erode(model.astype(np.uint8), _CROSS, borderType=cv2.BORDER_REPLICATE)
@@ -64,20 +59,18 @@ def _scene(body, rng, skew: float):
 
 
 def _assert_same_chunks(ref, new):
+    """Bit for bit: a re-fit's outcome can hinge on the last bit (long runs are chaotic)."""
     assert len(ref) == len(new)
     for a, b in zip(ref, new):
         assert len(a) == len(b) == 6
         for x, y in zip(a, b):
             assert x.shape == y.shape and x.dtype == y.dtype
-            if x.dtype.kind == "f":
-                np.testing.assert_allclose(y, x, rtol=RTOL, atol=RTOL)
-            else:
-                np.testing.assert_array_equal(y, x)
+            np.testing.assert_array_equal(y, x)
 
 
 @pytest.mark.parametrize("caps", [(2500, 2500), (97, 61)])
 @pytest.mark.parametrize("skew", [0.0, 0.8])
-def test_terms_equal_the_numpy_reference(body, rng, monkeypatch, caps, skew):
+def test_terms_equal_the_numpy_reference_bit_for_bit(body, rng, monkeypatch, caps, skew):
     monkeypatch.setattr(fitinit, "MAX_OUTLINE_PER_VIEW", caps[0])
     monkeypatch.setattr(fitinit, "MAX_COVERAGE_PER_VIEW", caps[1])
     cam, labels, depth, fg = _scene(body, rng, skew)
