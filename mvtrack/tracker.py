@@ -338,11 +338,17 @@ class ViewImages:
             gradient_stack(img, st)
 
     def assign(self, stacks: list[np.ndarray], std: float) -> None:
-        """Take a pyramid built elsewhere (:func:`view_pyramid`, in the reader thread)."""
+        """Copy in a pyramid built elsewhere (:func:`view_pyramid`, in the reader thread).
+
+        Copied into this view's own arrays, not swapped for them: with new arrays each frame the
+        3000-frame harness sequence diverged from frame 1365 on (by 1e-7 at first), so some
+        consumer sees these arrays across frames; the copy keeps every result as before.
+        """
         if [s.shape for s in stacks] != [s.shape for s in self.stacks]:
             raise InputError(f"view pyramid: expected levels of {[s.shape for s in self.stacks]}, "
                              f"got {[s.shape for s in stacks]}")
-        self.stacks = stacks
+        for own, new in zip(self.stacks, stacks):
+            np.copyto(own, new)
         self.std = std
 
 

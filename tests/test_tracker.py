@@ -336,7 +336,10 @@ def test_view_pyramid_equals_the_in_place_fill(rng):
     for a, b in zip(stacks, vi.stacks):
         np.testing.assert_array_equal(a, b)
     other = ViewImages(cam, 3)
+    own = list(other.stacks)
     other.assign(stacks, std)
-    assert other.stacks is stacks
+    assert all(a is b for a, b in zip(other.stacks, own))      # its own arrays, the values copied in
+    for a, b in zip(other.stacks, vi.stacks):
+        np.testing.assert_array_equal(a, b)
     with pytest.raises(InputError, match="view pyramid: expected levels"):
         other.assign(stacks[:2], std)
