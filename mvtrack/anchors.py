@@ -950,8 +950,6 @@ class Anchors:
                 cview = np.repeat(view[:, :, None], 3, axis=2) if view.ndim == 2 else view  # grey: no colour model
                 mask, box = clean_roi(fg.raw(cview), fg.options, SIL_BAND_PX)
                 frame = silhouette_frame(mask, self.levels if self.silhouette_on else 0, box)
-                if FLOW_GATE:
-                    frame.dilated  # noqa: B018 -- the flow gate's mask, grown here in the reader thread
             else:
                 frame = SilhouetteFrame(None, [])
             if self.edges_on:

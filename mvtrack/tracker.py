@@ -329,45 +329,12 @@ class ViewImages:
         self.std = 0.0
 
     def fill(self, grey: np.ndarray) -> None:
-        """Build the pyramid of ``grey`` (H, W) float32 in place."""
         img = grey
-        self.std = view_std(grey)
+        self.std = float(np.asarray(grey)[::4, ::4].std())  # blank-view check (Tracker.check_views)
         for lev, st in enumerate(self.stacks):
             if lev > 0:
                 img = half(img)
             gradient_stack(img, st)
-
-    def assign(self, stacks: list[np.ndarray], std: float) -> None:
-        """Copy in a pyramid built elsewhere (:func:`view_pyramid`, in the reader thread).
-
-        Copied into this view's own arrays, not swapped for them: with new arrays each frame the
-        3000-frame harness sequence diverged from frame 1365 on (by 1e-7 at first), so some
-        consumer sees these arrays across frames; the copy keeps every result as before.
-        """
-        if [s.shape for s in stacks] != [s.shape for s in self.stacks]:
-            raise InputError(f"view pyramid: expected levels of {[s.shape for s in self.stacks]}, "
-                             f"got {[s.shape for s in stacks]}")
-        for own, new in zip(self.stacks, stacks):
-            np.copyto(own, new)
-        self.std = std
-
-
-def view_std(grey: np.ndarray) -> float:
-    """The spread of a view's grey levels (every 4th pixel), for the blank-view check
-    (:meth:`Tracker.check_views`)."""
-    return float(np.asarray(grey)[::4, ::4].std())
-
-
-def view_pyramid(grey: np.ndarray, levels: int) -> tuple[list[np.ndarray], float]:
-    """(H, W) float32 grey view -> (per level a new (h, w, 3) float32 stack, its spread): what
-    :meth:`ViewImages.fill` computes, into new arrays (thread-safe)."""
-    stacks = []
-    img = grey
-    for lev in range(levels):
-        if lev > 0:
-            img = half(img)
-        stacks.append(gradient_stack(img))
-    return stacks, view_std(grey)
 
 
 class Tracker:
@@ -444,23 +411,18 @@ class Tracker:
         return [und(to_grey(view)) for view, und in zip(views, self.undistort)]
 
     def prepare_frame(self, views):
-        """A frame's views -> (per view its pyramid and spread (:func:`view_pyramid`), the absolute
-        terms' data) (thread-safe; no tracker state: the reader thread builds the pyramids)."""
+        """A frame's views -> (grey images, the absolute terms' data) (thread-safe; no tracker state)."""
         if self.anchors is None or not self.anchors.needs_colour:
-            greys, aux = self.prepare(views), None
-        else:
-            if len(views) != len(self.cameras):
-                raise InputError(f"expected {len(self.cameras)} views per frame, got {len(views)}")
-            und = [u(v) for v, u in zip(views, self.undistort)]
-            greys, aux = [to_grey(v) for v in und], self.anchors.prepare(und)
-        return [view_pyramid(g, self.levels) for g in greys], aux
+            return self.prepare(views), None
+        if len(views) != len(self.cameras):
+            raise InputError(f"expected {len(self.cameras)} views per frame, got {len(views)}")
+        und = [u(v) for v, u in zip(views, self.undistort)]
+        return [to_grey(v) for v in und], self.anchors.prepare(und)
 
     def load_frame(self, prepared) -> None:
         """Load what :meth:`prepare_frame` gave into the 'next' buffers."""
-        pyramids, aux = prepared
-        nxt = self.images[1 - self._cur]
-        for vi, (stacks, std) in enumerate(pyramids):
-            nxt[vi].assign(stacks, std)
+        greys, aux = prepared
+        self.load_grey(greys)
         if self.anchors is not None:
             self.anchors.load(aux)
 
@@ -786,10 +748,9 @@ class _Prefetch:
     """Iterate ``source`` through ``fn`` in background threads; errors re-raised in the caller.
 
     Two threads in a pipeline: one decodes (iterates ``source``: OpenCV's decoder), one
-    applies ``fn`` (grey, undistortion, foreground masks, image pyramids) to the frames in
-    order, so the two stages and the solve in the caller share the cores (on the bench walk
-    the reader's two stages took about 7 ms each per frame before the pyramids moved here:
-    one thread for both was the slowest of the loop).
+    applies ``fn`` (grey, undistortion, foreground masks) to the frames in order, so the two
+    stages and the solve in the caller share the cores (on the bench walk the reader's two
+    stages take about 7 ms each per frame: one thread for both was the slowest of the loop).
     The frames and their results are the same as with one thread, in the same order.
     """
 

@@ -319,27 +319,3 @@ def test_simulated_pitch_with_a_background_clip(simulated):
     assert s["frames"] == 91 and s["lost_frames"] == 0, s
     assert s["joint_mean_mm"] < 10 and s["marker_mean_mm"] < 15, s
 
-
-def test_view_pyramid_equals_the_in_place_fill(rng):
-    """The reader thread's pyramid (tracker.view_pyramid) is the one ViewImages.fill builds."""
-    from mvtrack.camera import Camera
-    from mvtrack.errors import InputError
-    from mvtrack.tracker import ViewImages, view_pyramid
-
-    cam = Camera("c", (96, 72), K=np.array([[90.0, 0, 47.5], [0, 90.0, 35.5], [0, 0, 1]]))
-    grey = (rng.random((72, 96)) * 255).astype(np.float32)
-    vi = ViewImages(cam, 3)
-    vi.fill(grey)
-    stacks, std = view_pyramid(grey, 3)
-    assert std == vi.std
-    assert [s.shape for s in stacks] == [(72, 96, 3), (36, 48, 3), (18, 24, 3)]
-    for a, b in zip(stacks, vi.stacks):
-        np.testing.assert_array_equal(a, b)
-    other = ViewImages(cam, 3)
-    own = list(other.stacks)
-    other.assign(stacks, std)
-    assert all(a is b for a, b in zip(other.stacks, own))      # its own arrays, the values copied in
-    for a, b in zip(other.stacks, vi.stacks):
-        np.testing.assert_array_equal(a, b)
-    with pytest.raises(InputError, match="view pyramid: expected levels"):
-        other.assign(stacks[:2], std)
