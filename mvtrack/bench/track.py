@@ -309,8 +309,8 @@ def _inprocess_tables(report, body, cams4, Ts, rend4, views4) -> None:
     report(f"track: frames/s in process and time per frame (ms), {SIZE[0]}x{SIZE[1]} views, "
            f"{FRAMES_INPROCESS} frames, 39 parameters (load average {os.getloadavg()[0]:.1f} on "
            f"{os.cpu_count()} CPUs)",
-           ["cameras", "settings", "frames/s (wall)", "frames/s (CPU time)", "render", "gradients (loading the pyramids)",
-            "build", "solve", "io", "grey+undistort+pyramids (reader thread)", "sum"], rows)
+           ["cameras", "settings", "frames/s (wall)", "frames/s (CPU time)", "render", "gradients", "build",
+            "solve", "io", "grey+undistort (reader thread)", "sum"], rows)
 
 
 def _process_tables(report, body, Ts, views4) -> None:
