@@ -318,4 +318,3 @@ def test_simulated_pitch_with_a_background_clip(simulated):
     s = _cli_track_eval(folder, "poses_bg.jsonl", "--background", str(folder / "background.avi"))
     assert s["frames"] == 91 and s["lost_frames"] == 0, s
     assert s["joint_mean_mm"] < 10 and s["marker_mean_mm"] < 15, s
-
