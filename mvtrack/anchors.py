@@ -1274,10 +1274,11 @@ def backgrounds_from_video(rig, paths, n_samples: int | None = None, max_scan: i
 
     Each sample is the frame a seek to it reads (:func:`mvtrack.video.read_frames_at`: samples
     close together are reached by decoding forward on one capture, which costs less than
-    OpenCV's seeks; the video is not decoded twice; :data:`BACKGROUND_DECODERS` captures decode
-    runs of the samples at once); a sample that cannot be read (a video that ends early) is skipped. The median needs the subject to move
-    away from every pixel in most samples: for a subject that stays in one place, record
-    and give a clip of the empty scene instead.
+    OpenCV's seeks; the video is not decoded twice; :data:`BACKGROUND_DECODERS` captures
+    decode runs of the samples at once); a sample that cannot be read (a video that ends
+    early) is skipped. The median needs the subject to move away from every pixel in most
+    samples: for a subject that stays in one place, record and give a clip of the empty
+    scene instead.
 
     Args:
         rig: the rig (camera order of the views).

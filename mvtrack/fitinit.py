@@ -753,6 +753,22 @@ def _world_gradient(cam: Camera, p_cam: np.ndarray, g_img: np.ndarray) -> np.nda
     return g_cam @ cam.R_world_cam.T
 
 
+def _outline(model: np.ndarray, border: tuple[bool, bool, bool, bool] = (True,) * 4) -> np.ndarray:
+    """(h, w) bool outline of a region: its pixels with a 4-neighbour outside it (beyond the box
+    counts as inside), those on the box edges that are image borders (top, bottom, left, right) left out."""
+    er = cv2.erode(model.astype(np.uint8), _CROSS, borderType=cv2.BORDER_REPLICATE)
+    outline = model & (er == 0)
+    if border[0]:
+        outline[0, :] = False
+    if border[1]:
+        outline[-1, :] = False
+    if border[2]:
+        outline[:, 0] = False
+    if border[3]:
+        outline[:, -1] = False
+    return outline
+
+
 def _silhouette_terms(cam: Camera, model: np.ndarray, labels: np.ndarray, depth: np.ndarray,
                       fg: np.ndarray, sdf: np.ndarray, sdf_gx: np.ndarray, sdf_gy: np.ndarray,
                       outline_weight: float, coverage_weight: float, scale_px: float,
@@ -775,19 +791,8 @@ def _silhouette_terms(cam: Camera, model: np.ndarray, labels: np.ndarray, depth:
         chunks ``(r, w, part, p_world, g_world, scale)`` of (N,) / (N, 3) arrays.
     """
     chunks = []
-    # outline: model pixels with a 4-neighbour outside the region, image border excluded
     u0, v0 = offset
-    er = cv2.erode(model.astype(np.uint8), _CROSS, borderType=cv2.BORDER_REPLICATE)
-    outline = model & (er == 0)
-    if border[0]:
-        outline[0, :] = False
-    if border[1]:
-        outline[-1, :] = False
-    if border[2]:
-        outline[:, 0] = False
-    if border[3]:
-        outline[:, -1] = False
-    vv, uu = np.nonzero(outline)
+    vv, uu = np.nonzero(_outline(model, border))
     if len(uu) and outline_weight > 0:
         idx, sw = _stride_sample(len(uu), MAX_OUTLINE_PER_VIEW)
         vv, uu = vv[idx], uu[idx]

@@ -9,24 +9,14 @@ from conftest import ring_cameras
 
 from mvtrack import fitinit, fitterms
 from mvtrack.camera import Camera
-from mvtrack.fitinit import _CROSS, _silhouette_terms, _smooth_gradients
+from mvtrack.fitinit import _outline, _silhouette_terms, _smooth_gradients
 from mvtrack.kinematics import Pose, forward_kinematics, rest_pose
 from mvtrack.render import Renderer
 from mvtrack.rotations import exp_so3
 from mvtrack.silhouette import signed_distance
 
 def _reference_pixels(model, fg, border):
-    er = cv2.erode(model.astype(np.uint8), _CROSS, borderType=cv2.BORDER_REPLICATE)
-    outline = model & (er == 0)
-    if border[0]:
-        outline[0, :] = False
-    if border[1]:
-        outline[-1, :] = False
-    if border[2]:
-        outline[:, 0] = False
-    if border[3]:
-        outline[:, -1] = False
-    return np.nonzero(outline), np.nonzero(fg & ~model), np.nonzero(model)
+    return np.nonzero(_outline(model, border)), np.nonzero(fg & ~model), np.nonzero(model)
 
 
 @pytest.mark.parametrize("border", [(True,) * 4, (False,) * 4, (True, False, False, True), (False, True, True, False)])
