@@ -294,6 +294,9 @@ class SilhouetteFrame:
     mask: np.ndarray | None
     stacks: list
     edges: list | None = None
+    #: (n, 3) float32 colours at the pixels of the view's first background hole
+    #: (:meth:`mvtrack.holefill.HoleFiller.colours`), or None
+    hole_colours: np.ndarray | None = None
 
     @property
     def dilated(self) -> np.ndarray:
@@ -885,6 +888,8 @@ class Anchors:
         #: per view (H, W) bool pixels whose background model tells nothing (see
         #: :meth:`mvtrack.keyframes.KeyFrames.find_holes`), or None
         self.holes: list | None = None
+        #: a :class:`mvtrack.holefill.HoleFiller` that learns the background in the holes, or None
+        self.filler = None
         self._register = True
         self.times = {"silhouette": 0.0, "template": 0.0, "edges": 0.0}
         if silhouette_weight > 0 and foreground is None:
@@ -938,18 +943,23 @@ class Anchors:
         return out
 
     # ---- per frame data ------------------------------------------------------------
-    def prepare(self, colour_views) -> list | None:
+    def prepare(self, colour_views, index: int | None = None) -> list | None:
         """Undistorted BGR views -> per view :class:`SilhouetteFrame` (thread-safe); its ``mask`` is
-        None without a background model, its ``edges`` None without the edge term."""
+        None without a background model, its ``edges`` None without the edge term. ``index``: the
+        run frame (0: the first), for the background models that :attr:`filler` learns."""
         if not (self.masks_on or self.edges_on):
             return None
+        filler = self.filler if index is not None else None
+        models = filler.models(index) if filler is not None else self.foreground
         out = []
         for vi, view in enumerate(colour_views):
             if self.masks_on:
-                fg = self.foreground[vi]
+                fg = models[vi]
                 cview = np.repeat(view[:, :, None], 3, axis=2) if view.ndim == 2 else view  # grey: no colour model
                 mask, box = clean_roi(fg.raw(cview), fg.options, SIL_BAND_PX)
                 frame = silhouette_frame(mask, self.levels if self.silhouette_on else 0, box)
+                if filler is not None:
+                    frame.hole_colours = filler.colours(vi, cview)
             else:
                 frame = SilhouetteFrame(None, [])
             if self.edges_on:

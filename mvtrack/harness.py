@@ -92,6 +92,7 @@ def configurations(defaults=None) -> dict:
         "+edges": replace(off, edges=True),
         "defaults": d,
         NO_CLIP: d,
+        NO_CLIP_FILL: replace(d, fill_holes=True),
     }
 
 
@@ -99,11 +100,13 @@ def configurations(defaults=None) -> dict:
 #: video itself (checked against the first frame, see :meth:`mvtrack.keyframes.KeyFrames.find_holes`),
 #: as ``mvtrack track`` does without ``--background``.
 NO_CLIP = "no clip (median bg)"
+#: ... with the holes filled while tracking (``--fill-holes``, :mod:`mvtrack.holefill`).
+NO_CLIP_FILL = "no clip + fill holes"
 
 
 def background_of(config: str) -> str:
     """The background model a configuration is tracked with (:func:`backgrounds`)."""
-    return "median" if config == NO_CLIP else "clip"
+    return "median" if config in (NO_CLIP, NO_CLIP_FILL) else "clip"
 
 
 # ---------------------------------------------------------------------------
@@ -426,6 +429,8 @@ def main(argv=None) -> int:
     if args.configs:
         want = [c.strip() for c in args.configs.split(",")]
         cfgs = {k: v for k, v in cfgs.items() if k in want}
+    else:   # an option that is off is measured when asked for
+        cfgs.pop(NO_CLIP_FILL)
     panels, rows = [], []
     for sc in chosen:
         folder = ensure_recording(sc, args.data)

@@ -151,6 +151,11 @@ FIRST_FRAME_LOSSY_MIN_DIFF = 20.0
 #: kept when they cover at least :data:`HOLE_MIN_FRAC` of the model. Measured without a clip on the
 #: 3000-frame harness sequence: 69 mm mean (lost at 1875) with unopened partial holes, 509 mm (lost at
 #: 696) without any; the unopened holes froze an initial pose 4 cm off in place (tests/test_drift.py).
+#: :mod:`mvtrack.holefill` (TrackOptions.fill_holes): the background in the holes is observed only at
+#: frames written ok without these flags, whose silhouette overlap is as good as the recent frames'
+#: (within IOU_TRUST_DROP): a background learned from a mistracked frame stays.
+FILL_DISTRUST = frozenset({"silhouette_mismatch", "silhouette_degraded", "pose_jump",
+                           "recovered", "refit_failed", "retried", "after_loss"})
 HOLE_OPEN_PX = 4
 HOLE_GROW_PX = 3
 HOLE_MIN_FRAC = 0.05
@@ -181,6 +186,7 @@ class KeyFrames:
         self.last_ok: Pose | None = None   # the last frame written ok (a recovery's second start)
         #: per view (H, W) bool background holes, or None (see :meth:`find_holes`)
         self.holes: list | None = None
+        self._dropped: set = set()   # views whose holes were dropped (their silhouettes are not used)
         self.refits = 0
         self.seconds = 0.0
 
@@ -328,11 +334,52 @@ class KeyFrames:
         self.holes = holes if any(h is not None for h in holes) else None
         anchors.holes = self.holes
 
+    def start_filler(self) -> None:
+        """Learn the background in the holes while tracking (:mod:`mvtrack.holefill`; the option
+        :attr:`~mvtrack.tracker.TrackOptions.fill_holes`)."""
+        from .holefill import HoleFiller
+
+        anchors = self.tracker.anchors
+        if not self.tracker.options.fill_holes or not self._has_holes() or anchors.foreground is None:
+            return
+        tol = [max(fg.options.min_difference, FIRST_FRAME_LOSSY_MIN_DIFF if fg.options.edge_fraction > 0 else 0.0)
+               for fg in anchors.foreground]
+        anchors.filler = HoleFiller(anchors.foreground, self.holes, tol)
+        anchors.filler.drop(self._dropped)
+
+    def learn_background(self, index: int, renders) -> None:
+        """At run frame ``index`` (the next frame; ``renders`` of the reference frame's written pose):
+        the filler observes the reference frame, and the holes become those of the next frame's masks."""
+        from .tracker import STATUS_OK
+
+        filler = self.tracker.anchors.filler
+        if filler is None:
+            return
+        if self.records:
+            st, fl, terms = self.records[-1]
+            iou = terms.get("iou")
+            trusted = (st == STATUS_OK and not fl & FILL_DISTRUST and isinstance(iou, (int, float))
+                       and iou >= self.reference - IOU_TRUST_DROP)
+        else:
+            trusted = index == 1   # the first frame, at its given pose
+        ref = self.tracker.anchors.ref_frame
+        colours = [None if d is None else d.hole_colours for d in ref] if ref is not None else None
+        if colours is not None:
+            filler.learn(index - 1, trusted, renders, colours, renders[0][0].shape[0] / 240)
+        else:
+            filler.learn(index - 1, False, renders, [None] * len(renders))
+        holes = filler.holes(index)
+        self.holes = holes if any(h is not None for h in holes) else None
+        self.tracker.anchors.holes = self.holes
+
     def _has_holes(self) -> bool:
         """Does some view take the model's own silhouette somewhere (a first-frame background's hole)?"""
         return self.holes is not None and any(h is not None for h in self.holes)
 
     def _drop_holes(self, views) -> None:
+        self._dropped |= set(views)
+        if self.tracker.anchors.filler is not None:
+            self.tracker.anchors.filler.drop(views)
         if self.holes is not None:
             self.holes = [None if vi in views else h for vi, h in enumerate(self.holes)]
             if all(h is None for h in self.holes):

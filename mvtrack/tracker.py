@@ -23,6 +23,7 @@ downstream is pinhole.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import queue
 import threading
@@ -157,6 +158,9 @@ class TrackOptions:
             video that step only thins motion-blurred limbs and texture next to strong contrast.
             ``mvtrack track`` sets it from the video's codec
             (:attr:`mvtrack.video.VideoSource.lossless`).
+        fill_holes: learn the background behind the subject where it leaves a background hole
+            (:mod:`mvtrack.holefill`; off by default: it lowered the errors without a background clip
+            on most harness recordings but broke the simulated pitch; a resumed run is not exact).
     """
 
     iterations: int = 3
@@ -185,6 +189,7 @@ class TrackOptions:
     edges: bool = False
     edge_weight: float = 1.0
     lossy_video: bool = True
+    fill_holes: bool = False
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -410,14 +415,15 @@ class Tracker:
             raise InputError(f"expected {len(self.cameras)} views per frame, got {len(views)}")
         return [und(to_grey(view)) for view, und in zip(views, self.undistort)]
 
-    def prepare_frame(self, views):
-        """A frame's views -> (grey images, the absolute terms' data) (thread-safe; no tracker state)."""
+    def prepare_frame(self, views, index: int | None = None):
+        """A frame's views -> (grey images, the absolute terms' data) (thread-safe; no tracker state).
+        ``index``: the run frame (0: the first; see :meth:`mvtrack.anchors.Anchors.prepare`)."""
         if self.anchors is None or not self.anchors.needs_colour:
             return self.prepare(views), None
         if len(views) != len(self.cameras):
             raise InputError(f"expected {len(self.cameras)} views per frame, got {len(views)}")
         und = [u(v) for v, u in zip(views, self.undistort)]
-        return [to_grey(v) for v in und], self.anchors.prepare(und)
+        return [to_grey(v) for v in und], self.anchors.prepare(und, index)
 
     def load_frame(self, prepared) -> None:
         """Load what :meth:`prepare_frame` gave into the 'next' buffers."""
@@ -890,11 +896,17 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
     sums: dict[str, float] = {}
     t_start = time.perf_counter()
     pose = pose_from_world(body, init_T)
-    reader = _Prefetch(video, tracker.prepare_frame)
+    if tracker.keyframes is not None:
+        tracker.keyframes.start_filler()
+    counter = itertools.count()
+    reader = _Prefetch(video, lambda views: tracker.prepare_frame(views, next(counter)))
     try:
         n = _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, progress, summary,
                         counts, sums, resume)
     finally:
+        if tracker.anchors is not None and tracker.anchors.filler is not None:
+            tracker.anchors.filler.close()
+            log.info("track: %d background pixels learned behind the subject", tracker.anchors.filler.filled)
         reader.close()
     if n == 0:
         raise TrackingError("the video has no frames to track")
@@ -944,6 +956,8 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
             T_ref = tracker.math.fk(pose)
             renders = tracker.renderer.render_all(T_ref)
             t_render = time.perf_counter() - tr
+            if tracker.keyframes is not None:   # the background behind the subject, as it leaves
+                tracker.keyframes.learn_background(n, renders)
             tracker.rng = np.random.default_rng([options.seed, frame])  # per frame (resume)
             delta_pred = None
             if options.predict and prev_pose is not None:

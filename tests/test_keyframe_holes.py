@@ -49,11 +49,11 @@ def _base(body, rng):
     return cams, pose, T, renders, room, _paint(renders, room)
 
 
-def _scene(body, rng, subject_in_background: bool):
+def _scene(body, rng, subject_in_background: bool, fill_holes: bool = False):
     cams, pose, T, renders, room, views = _base(body, rng)
     bgs = [Background((v if subject_in_background else r).astype(np.float32), np.full(r.shape[:2], 2, np.float32))
            for v, r in zip(views, room)]
-    tr = Tracker(body, cams, TrackOptions(), backgrounds=bgs)
+    tr = Tracker(body, cams, TrackOptions(fill_holes=fill_holes), backgrounds=bgs)
     kf = KeyFrames(tr, 30.0)
     return tr, kf, T, pose, views, room, renders
 

@@ -138,6 +138,10 @@ def _warm_up(body, cameras, T, backend: str) -> None:
 @click.option("--refit/--no-refit", default=None,
               help="Key-frame re-fits (fit-init from the current estimate) when the silhouettes degrade "
                    "or a frame is not ok; a successful re-fit recovers a lost track [default: see README].")
+@click.option("--fill-holes/--no-fill-holes", default=None,
+              help="Learn the background behind the subject where it leaves a background hole (a temporal "
+                   "median that holds the subject) while tracking; a resumed run is then not exact "
+                   "[default: off].")
 @click.option("--background", multiple=True,
               help="Background of the silhouettes: a clip or image(s) of the empty scene (quad: one; separate: "
                    "one per camera; repeat the option) [default: temporal median of the video].")
@@ -148,7 +152,7 @@ def _warm_up(body, cameras, T, backend: str) -> None:
                    "rest (same result as an uninterrupted run with the same options).")
 def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, frames, iterations, levels,
               robust, predict, joint_limits, visibility, silhouette, silhouette_weight, template, template_weight,
-              edges, edge_weight, refit, background, backend, resume):
+              edges, edge_weight, refit, fill_holes, background, backend, resume):
     """Track the body through the VIDEO(s) of the RIG from an initial pose.
 
     VIDEO is one quad video (layout quad) or one video per camera in rig order
@@ -186,7 +190,7 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
                                       joint_limits=joint_limits, visibility=visibility, silhouette=silhouette,
                                       silhouette_weight=silhouette_weight, template=template,
                                       template_weight=template_weight, edges=edges, edge_weight=edge_weight,
-                                      refit=refit).items() if v is not None}
+                                      refit=refit, fill_holes=fill_holes).items() if v is not None}
     opts = replace(opts, **changes)
     if not (opts.silhouette or opts.refit):
         if bg_job is not None:   # not needed after all: stop its decoding, drop its result
