@@ -166,3 +166,23 @@ def test_track_fill_holes_is_deterministic_and_changes_the_result(cap, tmp_path)
     assert len(outs[0]) == N_FRAMES
     assert outs[0] == outs[1]
     assert len(learned) == 2 and learned[0] == learned[1] > 100, learned
+
+
+def test_track_fill_holes_resumes(cap, tmp_path):
+    """A ``--fill-holes`` run cut short and resumed completes: the frames before the cut as written,
+    every frame once (what was learned before the cut is learned again from the resumed frame on, so
+    the later frames need not equal an uninterrupted run's)."""
+    from click.testing import CliRunner
+
+    from mvtrack.cli import main
+
+    runner = CliRunner()
+    out = tmp_path / "poses.jsonl"
+    res = runner.invoke(main, ["-q", *track_args(cap, out, "--fill-holes", "--frames", "25")])
+    assert res.exit_code == 0, res.output
+    first = lines_of(out)
+    res = runner.invoke(main, ["-q", *track_args(cap, out, "--fill-holes", "--resume")])
+    assert res.exit_code == 0, res.output
+    lines = lines_of(out)
+    assert [x["frame"] for x in lines] == list(range(N_FRAMES))
+    assert lines[:25] == first
