@@ -151,14 +151,14 @@ FIRST_FRAME_LOSSY_MIN_DIFF = 20.0
 #: kept when they cover at least :data:`HOLE_MIN_FRAC` of the model. Measured without a clip on the
 #: 3000-frame harness sequence: 69 mm mean (lost at 1875) with unopened partial holes, 509 mm (lost at
 #: 696) without any; the unopened holes froze an initial pose 4 cm off in place (tests/test_drift.py).
+HOLE_OPEN_PX = 4
+HOLE_GROW_PX = 3
+HOLE_MIN_FRAC = 0.05
 #: :mod:`mvtrack.holefill` (TrackOptions.fill_holes): the background in the holes is observed only at
 #: frames written ok without these flags, whose silhouette overlap is as good as the recent frames'
 #: (within IOU_TRUST_DROP): a background learned from a mistracked frame stays.
 FILL_DISTRUST = frozenset({"silhouette_mismatch", "silhouette_degraded", "pose_jump",
                            "recovered", "refit_failed", "retried", "after_loss"})
-HOLE_OPEN_PX = 4
-HOLE_GROW_PX = 3
-HOLE_MIN_FRAC = 0.05
 
 
 class KeyFrames:
