@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from numba import njit
+from threadpoolctl import threadpool_limits
 
 from . import equations as eq
 from .body import Body
@@ -748,6 +749,13 @@ def pose_jump(pose_a: Pose, pose_b: Pose, fps: float) -> bool:
 
 #: Frames decoded ahead by the reader thread (decoding overlaps the solve).
 PREFETCH_FRAMES = 3
+#: BLAS threads while tracking (the solve and the reader threads each call BLAS). OpenBLAS splits a
+#: threaded call's sums among the threads it finds free at that moment, so the rounding of the
+#: solve depended on the reader threads' timing: two runs of the 3000-frame harness sequence (with a
+#: clip, run side by side) measured 10.20 and 10.70 mm. With one BLAS thread the two runs gave the
+#: same poses (14.56 mm both; a chaotic sequence: another rounding, another outcome), and the bench
+#: walk's process took the same time (9.3-10.3 s against 9.3-9.4 s).
+TRACK_BLAS_THREADS = 1
 
 
 class _Prefetch:
@@ -899,6 +907,7 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
     if tracker.keyframes is not None:
         tracker.keyframes.start_filler()
     counter = itertools.count()
+    blas = threadpool_limits(limits=TRACK_BLAS_THREADS, user_api="blas")
     reader = _Prefetch(video, lambda views: tracker.prepare_frame(views, next(counter)))
     try:
         n = _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, progress, summary,
@@ -908,6 +917,7 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
             tracker.anchors.filler.close()
             log.info("track: %d background pixels learned behind the subject", tracker.anchors.filler.filled)
         reader.close()
+        blas.restore_original_limits()
     if n == 0:
         raise TrackingError("the video has no frames to track")
     if resume is not None:  # the reference frame was not written again

@@ -134,6 +134,33 @@ def test_unrelated_frame_is_not_ok(mesh_sequence):
     assert sink.frames[12].status != "ok"
 
 
+def test_blas_runs_on_one_thread_while_tracking_and_is_restored_after(mesh_sequence):
+    """BLAS threads split their sums by the threads free at the call, which the reader threads
+    change (tracker.TRACK_BLAS_THREADS): the loop runs with one, the caller's setting comes back."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from mvtrack.tracker import TRACK_BLAS_THREADS
+
+    body, cams, rend, Ts, video = mesh_sequence
+    rig = Rig(30.0, Layout("separate"), tuple(cams))
+
+    def blas_threads():
+        return sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})
+
+    seen = []
+
+    class Sink(ListSink):
+        def write(self, f):
+            seen.append(blas_threads())
+            super().write(f)
+
+    with threadpool_limits(limits=2, user_api="blas"):
+        before = blas_threads()
+        track(rig, body, video[:4], Ts[0], TrackOptions(), Sink(), renderer=rend)
+        assert blas_threads() == before
+    assert before and len(seen) == 4 and all(s == [TRACK_BLAS_THREADS] for s in seen), (before, seen)
+
+
 def test_body_out_of_view_is_lost(mesh_sequence):
     body, cams, rend, Ts, video = mesh_sequence
     rig = Rig(30.0, Layout("separate"), tuple(cams))
