@@ -324,7 +324,7 @@ class KeyFrames:
             # no difference below FIRST_FRAME_LOSSY_MIN_DIFF counts
             opts = fg.options
             if opts.edge_fraction > 0:
-                opts = replace(opts, min_difference=max(opts.min_difference, FIRST_FRAME_LOSSY_MIN_DIFF))
+                opts = replace(opts, min_difference=_first_frame_min_difference(opts))
             anchors.foreground[vi] = ForegroundModel(Background(np.ascontiguousarray(und[vi], np.float32)),
                                                      opts)
             holes.append(cv2.dilate(model.astype(np.uint8), _disc(FIRST_FRAME_HOLE_PX * scale)).astype(bool))
@@ -342,8 +342,7 @@ class KeyFrames:
         anchors = self.tracker.anchors
         if not self.tracker.options.fill_holes or not self._has_holes() or anchors.foreground is None:
             return
-        tol = [max(fg.options.min_difference, FIRST_FRAME_LOSSY_MIN_DIFF if fg.options.edge_fraction > 0 else 0.0)
-               for fg in anchors.foreground]
+        tol = [_first_frame_min_difference(fg.options) for fg in anchors.foreground]
         anchors.filler = HoleFiller(anchors.foreground, self.holes, tol)
         anchors.filler.drop(self._dropped)
 
@@ -363,11 +362,8 @@ class KeyFrames:
         else:
             trusted = index == 1   # the first frame, at its given pose
         ref = self.tracker.anchors.ref_frame
-        colours = [None if d is None else d.hole_colours for d in ref] if ref is not None else None
-        if colours is not None:
-            filler.learn(index - 1, trusted, renders, colours, renders[0][0].shape[0] / 240)
-        else:
-            filler.learn(index - 1, False, renders, [None] * len(renders))
+        colours = [None] * len(renders) if ref is None else [None if d is None else d.hole_colours for d in ref]
+        filler.learn(index - 1, trusted and ref is not None, renders, colours, renders[0][0].shape[0] / 240)
         holes = filler.holes(index)
         self.holes = holes if any(h is not None for h in holes) else None
         self.tracker.anchors.holes = self.holes
@@ -597,6 +593,15 @@ def _disc(radius: float) -> np.ndarray:
     import cv2
 
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def _first_frame_min_difference(options) -> float:
+    """The smallest colour difference that counts against a first-frame background (and within which two
+    observations of one background colour agree): :data:`FIRST_FRAME_LOSSY_MIN_DIFF` on lossy colour
+    video (the views whose masks drop the halo), else the options' own."""
+    if options.edge_fraction > 0:
+        return max(options.min_difference, FIRST_FRAME_LOSSY_MIN_DIFF)
+    return options.min_difference
 
 
 def _partial_hole(model: np.ndarray, mask: np.ndarray, n_model: int, scale: float):
