@@ -55,7 +55,7 @@ from numba import njit
 
 from . import equations as eq
 from .imageops import gradient_stack, half
-from .silhouette import Background, SilhouetteOptions
+from .silhouette import Background, SilhouetteOptions, euclidean_distance
 
 log = logging.getLogger(__name__)
 
@@ -360,7 +360,7 @@ def edge_distance(grey: np.ndarray) -> np.ndarray:
     E = cv2.Canny(np.ascontiguousarray(g), EDGE_CANNY_LOW, EDGE_CANNY_HIGH)
     if not E.any():
         return np.full(g.shape, np.float32(EDGE_CUT_PX))
-    D = cv2.distanceTransform((E == 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    D = euclidean_distance((E == 0).astype(np.uint8))
     return np.minimum(D, np.float32(EDGE_CUT_PX)).astype(np.float32)
 
 

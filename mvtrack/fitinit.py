@@ -65,7 +65,7 @@ from .errors import TrackingError
 from .imageops import level_camera
 from .kinematics import Pose, apply_increment, forward_kinematics, place_part
 from .rotations import exp_so3, rot_y, rot_z
-from .silhouette import iou, signed_distance
+from .silhouette import euclidean_distance, iou, signed_distance
 
 log = logging.getLogger(__name__)
 
@@ -640,7 +640,7 @@ def _level_views(cameras: Sequence[Camera], masks: Sequence[np.ndarray], level: 
         if with_edges and views is not None:
             grey = np.clip(_downscale_grey(views[i], level), 0, 255).astype(np.uint8)
             edges = cv2.Canny(grey, CANNY_LOW, CANNY_HIGH)
-            dt = cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+            dt = euclidean_distance((edges == 0).astype(np.uint8))
             lv.edge_dt, lv.edge_gx, lv.edge_gy = _smooth_gradients(dt.astype(np.float32))
         out.append(lv)
     return out

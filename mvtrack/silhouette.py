@@ -279,6 +279,24 @@ def foreground_masks(views: Sequence[np.ndarray], backgrounds: Sequence[Backgrou
 # distance fields
 
 
+def euclidean_distance(src: np.ndarray) -> np.ndarray:
+    """Exact Euclidean distance (px) of every pixel to the nearest zero pixel: (H, W) uint8 ->
+    (H, W) float32 (``cv2.distanceTransform``, ``DIST_L2``, ``DIST_MASK_PRECISE``).
+
+    OpenCV's Intel IPP path of this transform (``ippiTrueDistanceTransform``) reads scratch memory
+    it has not initialised and returns results that differ in the last bits from one call to the
+    next on the same image (opencv/opencv#24082); through the re-fits that made two tracking runs
+    of the same inputs part ways after some hundred frames. IPP is turned off for this call only
+    (OpenCV keeps the setting per thread) and restored after.
+    """
+    prev = cv2.ipp.useIPP()
+    cv2.ipp.setUseIPP(False)
+    try:
+        return cv2.distanceTransform(np.ascontiguousarray(src, np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    finally:
+        cv2.ipp.setUseIPP(prev)
+
+
 def signed_distance(mask: np.ndarray) -> np.ndarray:
     """Signed distance (px) to the boundary of ``mask``: (H, W) bool -> (H, W) float32.
 
@@ -295,8 +313,8 @@ def signed_distance(mask: np.ndarray) -> np.ndarray:
     if m.all():
         return np.full((H, W), -big, np.float32)
     m8 = m.astype(np.uint8)
-    d_out = cv2.distanceTransform(1 - m8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    d_in = cv2.distanceTransform(m8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    d_out = euclidean_distance(1 - m8)
+    d_in = euclidean_distance(m8)
     return np.where(m, 0.5 - d_in, d_out - 0.5).astype(np.float32)
 
 

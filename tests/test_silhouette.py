@@ -9,7 +9,7 @@ import pytest
 from mvtrack.errors import InputError
 from mvtrack.silhouette import (Background, SilhouetteOptions, background_from_frames, clean_mask,
                                 colour_distortion, foreground_mask, foreground_masks, iou, raw_foreground,
-                                sample_indices, signed_distance)
+                                euclidean_distance, sample_indices, signed_distance)
 
 H, W = 240, 320
 
@@ -139,6 +139,39 @@ def test_signed_distance_of_a_disc():
     far = r > 25
     np.testing.assert_allclose(d[far], r[far] - 20.0, atol=0.75)
     assert (d[disc] < 0).all() and (d[~disc] > 0).all()
+
+
+@pytest.mark.parametrize("shape", [(60, 80), (100, 100), (240, 320)])
+def test_distance_fields_are_exact_and_the_same_on_every_call(shape):
+    # OpenCV's IPP true distance transform reads uninitialised scratch memory (opencv/opencv#24082):
+    # on these shapes its results changed in the last bits from one call to the next (2 distinct
+    # results in 30 calls), which made tracking runs irreproducible
+    from scipy import ndimage
+
+    H_, W_ = shape
+    yy, xx = np.mgrid[:H_, :W_]
+    mask = ((yy - H_ / 2) ** 2 / (H_ / 3) ** 2 + (xx - W_ / 2) ** 2 / (W_ / 10) ** 2 < 1) | \
+        ((yy > H_ // 5) & (yy < H_ // 3) & (xx > W_ // 2) & (xx < 3 * W_ // 4))
+    sdfs = {signed_distance(mask).tobytes() for _ in range(30)}
+    assert len(sdfs) == 1
+    d = euclidean_distance((~mask).astype(np.uint8))
+    assert d.dtype == np.float32 and d.shape == shape
+    np.testing.assert_allclose(d, ndimage.distance_transform_edt(~mask), rtol=1e-6, atol=0)
+    sdf = np.frombuffer(sdfs.pop(), np.float32).reshape(shape)
+    exact = np.where(mask, 0.5 - ndimage.distance_transform_edt(mask), ndimage.distance_transform_edt(~mask) - 0.5)
+    np.testing.assert_allclose(sdf, exact, rtol=1e-6, atol=1e-6)
+
+
+def test_distance_transform_leaves_the_callers_ipp_setting():
+    before = cv2.ipp.useIPP()
+    try:
+        for flag in (True, False):
+            cv2.ipp.setUseIPP(flag)
+            set_ = cv2.ipp.useIPP()   # (stays False in a build without IPP)
+            euclidean_distance(np.ones((8, 8), np.uint8))
+            assert cv2.ipp.useIPP() == set_
+    finally:
+        cv2.ipp.setUseIPP(before)
 
 
 def test_signed_distance_empty_and_full():
