@@ -35,7 +35,7 @@ import numpy as np
 
 from .anchors import CachedRenderer
 from .kinematics import Pose, pose_from_world
-from .resume import as_written
+from .resume import RECENT_RECORDS, as_written
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +66,16 @@ IOU_ACCEPT_FLOOR = 0.55
 #: joints 25 mm off).
 MISMATCH_STATUS = True
 MISMATCH_MIN_HISTORY = 30
+#: The long memory of the overlaps: an ok frame whose mean IoU is more than LONG_MISMATCH_DROP below the
+#: IOU_REFERENCE_QUANTILE of the IoUs of the frames written ok over the last LONG_MEMORY_S seconds (at
+#: least IOU_HISTORY of them; at most resume.RECENT_RECORDS frames) is written ``degraded`` too (flag
+#: silhouette_mismatch). The recent reference follows a wrong pose that lasts: on the 3000-frame harness
+#: sequence without a clip, forearms 0.2-0.3 m off inside the silhouettes for hundreds of frames, their
+#: overlap 0.86-0.91 against 0.93-0.95 before, were written ok (48 % of the frames written ok had a joint
+#: over 100 mm off). Only the status changes: the policy goes on as with an ok frame, the poses are the
+#: same. (Used as the re-fits' reference as well, it measured worse: docs/robustness.md, Session 7.)
+LONG_MEMORY_S = 20.0
+LONG_MISMATCH_DROP = 0.07
 #: A frame is trusted for a template refresh when its IoU is within this of the recent median.
 IOU_TRUST_DROP = 0.03
 #: Ok frames whose IoUs form the reference, and its quantile.
@@ -181,6 +191,9 @@ class KeyFrames:
         if not isinstance(tracker.renderer, CachedRenderer):
             tracker.renderer = CachedRenderer(tracker.renderer)
         self.records: deque = deque(maxlen=RECENT)   # (status, flags, terms) as written
+        #: the IoUs of the frames written ok (None for the others) over the long memory
+        self.long_iou: deque = deque(maxlen=min(RECENT_RECORDS,
+                                                max(IOU_HISTORY, int(round(LONG_MEMORY_S * self.fps)))))
         #: views whose background model does not explain the first frame (None: not checked yet)
         self.bad_views: set | None = None
         self.last_ok: Pose | None = None   # the last frame written ok (a recovery's second start)
@@ -193,8 +206,9 @@ class KeyFrames:
     def restore(self, records) -> None:
         """Continue from the (status, flags, terms) of the frames an interrupted run wrote."""
         self.records.clear()
-        for st, fl, terms in list(records)[-RECENT:]:
-            self.records.append((st, frozenset(fl), dict(terms)))
+        self.long_iou.clear()
+        for st, fl, terms in list(records)[-max(RECENT, self.long_iou.maxlen):]:
+            self._remember(st, frozenset(fl), dict(terms))
         tracked = [t for _, _, t in self.records if "iou" in t or "bg_bad" in t]
         if tracked:
             names = [c.name for c in self.tracker.cameras]
@@ -203,6 +217,22 @@ class KeyFrames:
             self._drop_holes(self.bad_views)
 
     # ---- state, from the records ------------------------------------------------------
+    def _remember(self, status: str, flags: frozenset, terms: dict) -> None:
+        """One frame's record, as written (the policy's status: ``degraded`` is ``ok`` with the flag)."""
+        from .tracker import FLAG_MISMATCH, STATUS_OK
+
+        self.records.append((status, flags, terms))
+        v = terms.get("iou")
+        ok = status == STATUS_OK and FLAG_MISMATCH not in flags
+        self.long_iou.append(float(v) if ok and isinstance(v, (int, float)) and not isinstance(v, bool) else None)
+
+    @property
+    def reference_long(self) -> float:
+        """What good fits reached over the long memory (:data:`LONG_MEMORY_S`): the reference's quantile
+        of the IoUs of the frames written ok; -inf before IOU_HISTORY of them."""
+        h = [v for v in self.long_iou if v is not None]
+        return float(np.quantile(h, IOU_REFERENCE_QUANTILE)) if len(h) >= IOU_HISTORY else -np.inf
+
     def _ok_values(self, key: str) -> list:
         vals = [t.get(key) for st, fl, t in self.records if st == "ok"]
         return [v for v in vals if isinstance(v, (int, float))][-IOU_HISTORY:]
@@ -544,6 +574,8 @@ class KeyFrames:
             # below what a re-fit must reach to recover a frame, and no re-fit reached it: written degraded
             # (the policy goes on as with an ok frame: what a re-fit could not mend, a loss would not either)
             flags.add(FLAG_MISMATCH)
+        if MISMATCH_STATUS and res.status == STATUS_OK and mean < self.reference_long - LONG_MISMATCH_DROP:
+            flags.add(FLAG_MISMATCH)   # a wrong pose that lasts (the recent reference has followed it)
         res.terms["iou"] = mean if np.isfinite(mean) else None
         res.terms["iou_min"] = worst if np.isfinite(worst) else None
         if outcome is not None:
@@ -559,7 +591,7 @@ class KeyFrames:
         written = STATUS_LOST if (lost and res.status == STATUS_OK and "recovered" not in flags) else res.status
         if written == STATUS_OK:
             self.last_ok = pose
-        self.records.append((written, frozenset(flags), dict(res.terms)))
+        self._remember(written, frozenset(flags), dict(res.terms))
         return pose, res
 
     def _refit(self, pose: Pose, masks, strong: bool = False, search: bool = False):

@@ -48,8 +48,9 @@ log = logging.getLogger(__name__)
 
 #: Decimals of the transforms in a pose file (``PoseFrame.to_json``).
 FILE_DECIMALS = 10
-#: Frames whose status, flags and terms are handed back (the key-frame policy looks back on 64).
-RECENT_RECORDS = 64
+#: Frames whose status, flags and terms are handed back (the key-frame policy looks back on 64, its
+#: long memory of the overlaps on keyframes.LONG_MEMORY_S seconds: 2400 frames at 120 frames/s).
+RECENT_RECORDS = 2400
 #: Largest difference (m, or rotation-matrix entries) between the first line of
 #: an output being resumed and the initial pose: beyond it the output belongs to
 #: another run.

@@ -1,0 +1,70 @@
+"""The key-frame policy's state: its records and its long memory of the overlaps, live and resumed."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from mvtrack import keyframes as kf
+from mvtrack.resume import RECENT_RECORDS
+from mvtrack.tracker import FLAG_MISMATCH, STATUS_LOST, STATUS_OK
+
+
+def _policy(fps: float = 60.0) -> kf.KeyFrames:
+    tracker = SimpleNamespace(renderer=None, cameras=[SimpleNamespace(name="cam1")],
+                              anchors=SimpleNamespace(bad_views=set(), filler=None, holes=None))
+    return kf.KeyFrames(tracker, fps)
+
+
+def _records(ious, status=STATUS_OK, flags=()):
+    return [(status, list(flags), {"iou": float(v), "iou_min": float(v)}) for v in ious]
+
+
+def test_the_long_memory_keeps_what_good_fits_reached_after_the_recent_reference_followed_a_wrong_pose():
+    pol = _policy(60.0)
+    assert pol.long_iou.maxlen == round(kf.LONG_MEMORY_S * 60.0)
+    good, wrong = np.full(900, 0.95), np.full(300, 0.86)
+    pol.restore(_records(np.concatenate([good, wrong])))
+    # the recent reference (the last IOU_HISTORY ok frames) has followed the wrong pose ...
+    assert pol.reference == pytest.approx(0.86)
+    assert pol.reference - kf.IOU_ACCEPT_DROP < 0.86   # (the recent flag does not fire)
+    # ... the long one has not: 0.86 is more than LONG_MISMATCH_DROP below it
+    expected = np.quantile(np.concatenate([good, wrong]), kf.IOU_REFERENCE_QUANTILE)
+    assert pol.reference_long == pytest.approx(expected) == pytest.approx(0.95)
+    assert 0.86 < pol.reference_long - kf.LONG_MISMATCH_DROP
+
+
+def test_frames_not_written_ok_are_not_in_the_long_memory():
+    pol = _policy(60.0)
+    recs = _records(np.full(100, 0.95)) + _records(np.full(50, 0.5), flags=[FLAG_MISMATCH]) \
+        + _records(np.full(50, 0.4), status=STATUS_LOST)
+    pol.restore(recs)
+    assert [v for v in pol.long_iou if v is not None] == [0.95] * 100
+    assert pol.reference_long == pytest.approx(0.95)
+
+
+def test_the_long_memory_needs_a_history():
+    pol = _policy(60.0)
+    pol.restore(_records(np.full(kf.IOU_HISTORY - 1, 0.95)))
+    assert pol.reference_long == -np.inf
+    pol.restore(_records(np.full(kf.IOU_HISTORY, 0.95)))
+    assert pol.reference_long == pytest.approx(0.95)
+
+
+@pytest.mark.parametrize("fps", [2.0, 30.0, 120.0, 1000.0])
+def test_a_resumed_policy_has_the_state_of_the_uninterrupted_one(fps, rng):
+    n = 3000
+    ious = rng.uniform(0.8, 0.97, n)
+    status = rng.choice([STATUS_OK, STATUS_OK, STATUS_OK, STATUS_LOST], n)
+    recs = [(st, [FLAG_MISMATCH] if v < 0.82 else [], {"iou": float(v)}) for st, v in zip(status, ious)]
+    live = _policy(fps)
+    for st, fl, t in recs:
+        live._remember(st, frozenset(fl), dict(t))
+    resumed = _policy(fps)
+    resumed.restore(recs[-RECENT_RECORDS:])   # what mvtrack.resume hands back
+    assert list(resumed.records) == list(live.records) and len(live.records) == kf.RECENT
+    assert list(resumed.long_iou) == list(live.long_iou)
+    assert live.long_iou.maxlen <= RECENT_RECORDS
+    assert resumed.reference_long == live.reference_long
