@@ -176,7 +176,8 @@ class KeyFrames:
 
     Its state is a function of what the output holds (:mod:`mvtrack.resume`): the status,
     flags and ``terms`` (``iou``, ``iou_min``, ``refit``) of the last :data:`RECENT` frames
-    as written, so a resumed run continues exactly as an uninterrupted one (:meth:`restore`).
+    as written, and the IoUs of the frames written ok over the last :data:`LONG_MEMORY_S`
+    seconds, so a resumed run continues exactly as an uninterrupted one (:meth:`restore`).
 
     Args:
         tracker: the :class:`~mvtrack.tracker.Tracker` (its anchors provide the masks).
