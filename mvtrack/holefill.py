@@ -125,6 +125,12 @@ class HoleFiller:
                 out[vi] = hole
         return [None if vi in self._dropped else h for vi, h in enumerate(out)]
 
+    def at(self, index: int) -> None:
+        """Both sides are at run frame ``index`` (a replay of a resumed run's history, no reader yet):
+        what applies from there on becomes the base."""
+        with self._cond:
+            self._reader_at = self._main_at = index
+
     def drop(self, views) -> None:
         """These views' silhouettes are not used: nothing more is learned there."""
         self._dropped |= set(views)

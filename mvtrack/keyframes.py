@@ -201,6 +201,8 @@ class KeyFrames:
         #: per view (H, W) bool background holes, or None (see :meth:`find_holes`)
         self.holes: list | None = None
         self._dropped: set = set()   # views whose holes were dropped (their silhouettes are not used)
+        #: run frames of a resumed run's output before its first frame (:meth:`replay_background`)
+        self.index_offset = 0
         self.refits = 0
         self.seconds = 0.0
 
@@ -234,15 +236,18 @@ class KeyFrames:
         h = [v for v in self.long_iou if v is not None]
         return float(np.quantile(h, IOU_REFERENCE_QUANTILE)) if len(h) >= IOU_HISTORY else -np.inf
 
-    def _ok_values(self, key: str) -> list:
-        vals = [t.get(key) for st, fl, t in self.records if st == "ok"]
+    def _ok_values(self, key: str, records=None) -> list:
+        vals = [t.get(key) for st, fl, t in (self.records if records is None else records) if st == "ok"]
         return [v for v in vals if isinstance(v, (int, float))][-IOU_HISTORY:]
 
     @property
     def reference(self) -> float:
         """What a good fit reaches now: a high quantile of the recent ok frames' IoUs (a slow
         degradation does not lower it the way a median would)."""
-        h = self._ok_values("iou")
+        return self._reference_of(self.records)
+
+    def _reference_of(self, records) -> float:
+        h = self._ok_values("iou", records)
         return float(np.quantile(h, IOU_REFERENCE_QUANTILE)) if len(h) >= 5 else IOU_DEFAULT
 
     @property
@@ -380,24 +385,67 @@ class KeyFrames:
     def learn_background(self, index: int, renders) -> None:
         """At run frame ``index`` (the next frame; ``renders`` of the reference frame's written pose):
         the filler observes the reference frame, and the holes become those of the next frame's masks."""
-        from .tracker import STATUS_OK
-
         filler = self.tracker.anchors.filler
         if filler is None:
             return
-        if self.records:
-            st, fl, terms = self.records[-1]
-            iou = terms.get("iou")
-            trusted = (st == STATUS_OK and not fl & FILL_DISTRUST and isinstance(iou, (int, float))
-                       and iou >= self.reference - IOU_TRUST_DROP)
-        else:
-            trusted = index == 1   # the first frame, at its given pose
         ref = self.tracker.anchors.ref_frame
         colours = [None] * len(renders) if ref is None else [None if d is None else d.hole_colours for d in ref]
-        filler.learn(index - 1, trusted and ref is not None, renders, colours, renders[0][0].shape[0] / 240)
-        holes = filler.holes(index)
+        at = index + self.index_offset
+        trusted = self._fill_trusted(self.records, at)
+        filler.learn(at - 1, trusted and ref is not None, renders, colours, renders[0][0].shape[0] / 240)
+        holes = filler.holes(at)
         self.holes = holes if any(h is not None for h in holes) else None
         self.tracker.anchors.holes = self.holes
+
+    def _fill_trusted(self, records, index: int) -> bool:
+        """Is the frame before run frame ``index`` (its record the last of ``records``) one whose
+        background the filler may learn (:data:`FILL_DISTRUST`)?"""
+        from .tracker import STATUS_OK
+
+        if not records:
+            return index == 1   # the first frame, at its given pose
+        st, fl, terms = records[-1]
+        iou = terms.get("iou")
+        return (st == STATUS_OK and not fl & FILL_DISTRUST and isinstance(iou, (int, float))
+                and iou >= self._reference_of(records) - IOU_TRUST_DROP)
+
+    def replay_background(self, history) -> int:
+        """A resumed run learns again what the interrupted one learned (so it continues exactly as an
+        uninterrupted run): the filler observes every frame of the output before the resumed one,
+        at its written pose, trusted as the policy trusted it then.
+
+        Args:
+            history: ``(views, PoseFrame)`` of the run's frames from its first up to the one before
+                the resumed frame, in order: the video's views as recorded and the output's lines.
+
+        Returns:
+            The frames replayed (the run-index offset of the resumed run's first frame).
+        """
+        from .tracker import policy_status
+
+        tr = self.tracker
+        filler = tr.anchors.filler if tr.anchors is not None else None
+        if filler is None:   # nothing was learned: the history is not read
+            return 0
+        records: deque = deque(maxlen=RECENT)
+        n = 0
+        for views, line in history:
+            if n > 0:   # the first line is the initial pose: no record (as in the uninterrupted run)
+                records.append((policy_status(line.status), frozenset(line.extra.get("flags", []) or []),
+                                dict(line.extra.get("terms", {}) or {})))
+            T = tr.math.fk(pose_from_world(tr.body, line.T_array(tr.body)))   # bit for bit as written
+            renders = tr.renderer.render_all(T)
+            und = [u(v) for v, u in zip(views, tr.undistort)]
+            colours = [filler.colours(vi, np.repeat(v[:, :, None], 3, axis=2) if v.ndim == 2 else v)
+                       for vi, v in enumerate(und)]
+            filler.at(n)
+            filler.learn(n, self._fill_trusted(records, n + 1), renders, colours, renders[0][0].shape[0] / 240)
+            n += 1
+        self.index_offset = n
+        holes = filler.holes(n)
+        self.holes = holes if any(h is not None for h in holes) else None
+        tr.anchors.holes = self.holes
+        return n
 
     def _has_holes(self) -> bool:
         """Does some view take the model's own silhouette somewhere (a first-frame background's hole)?"""

@@ -88,7 +88,7 @@ class ResumeState:
         T_prev: (P, 4, 4) the pose of the frame before it, or None (for the prediction).
         history: written residuals of the last ok tracked frames (oldest first).
         lost: the last frame started or continued a loss (the following frames stay lost
-            until recovered; :func:`mvtrack.tracker.starts_loss`).
+            until recovered; :func:`mvtrack.tracker.next_loss_state` over the lines).
         flags: the flags of the last frame (views frozen there are stale in the next pair).
         truncated: characters of a cut-off last line that were removed.
         recent: (status, flags, terms) of the last :data:`RECENT_RECORDS` frames, oldest first
@@ -119,7 +119,7 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
             consecutive from ``start``, or it starts from another initial pose.
         OutputError: the file cannot be read or cut.
     """
-    from .tracker import RESIDUAL_HISTORY, STATUS_OK, policy_status, starts_loss
+    from .tracker import RESIDUAL_HISTORY, STATUS_OK, next_loss_state, policy_status
 
     path = os.fspath(path)
     if history_len is None:
@@ -141,6 +141,7 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
     history: deque = deque(maxlen=history_len)
     recent: deque = deque(maxlen=RECENT_RECORDS)
     n = 0
+    lost = False
     for f in reader:
         want = start + n
         if f.frame != want:
@@ -158,6 +159,7 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
             if not isinstance(r, (int, float)) or isinstance(r, bool):
                 raise InputError(f"{path}: line {n + 1}: cannot resume: no residual (not a track output)")
             history.append(float(r))
+        lost = next_loss_state(lost, f.status, f.extra.get("flags", []) or [])
         recent.append((policy_status(f.status), list(f.extra.get("flags", []) or []),
                        dict(f.extra.get("terms", {}) or {})))
         prev, last = last, f
@@ -166,5 +168,5 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
         return None
     return ResumeState(frame=last.frame, n_written=n, T=last.T_array(body, path),
                        T_prev=None if prev is None else prev.T_array(body, path), history=list(history),
-                       lost=starts_loss(last.status, last.extra.get("flags", [])),
+                       lost=lost,
                        flags=list(last.extra.get("flags", [])), truncated=cut, recent=list(recent))

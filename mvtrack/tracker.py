@@ -728,6 +728,14 @@ def starts_loss(status: str, flags) -> bool:
                 and not flags & {"residual_grew", "pose_jump", "nonfinite", "singular"})
 
 
+def next_loss_state(lost: bool, status: str, flags) -> bool:
+    """Are the frames after this one lost (until a recovery), given that the frames before it were
+    (``lost``)? A frame that starts a loss (:func:`starts_loss`) makes them so, and a loss goes on
+    through every frame that is not ok: an ill-conditioned frame starts none, but ends none either
+    (only an ok frame, i.e. a recovery, does)."""
+    return starts_loss(status, flags) or (lost and policy_status(status) != STATUS_OK)
+
+
 def _flag_jump(res: FrameResult, pose_a: Pose, pose_b: Pose, fps: float) -> None:
     if res.status == STATUS_OK and pose_jump(pose_a, pose_b, fps):
         res.status = STATUS_DIVERGED
@@ -858,7 +866,7 @@ class TrackSummary:
 
 def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = TrackOptions(), sink=None,
           first_frame: int = 0, renderer=None, progress=None, resume=None, backgrounds=None,
-          hole_reference=None) -> TrackSummary:
+          hole_reference=None, resume_history=None) -> TrackSummary:
     """Track ``body`` through ``video`` from the initial pose ``init_T``.
 
     Args:
@@ -881,6 +889,11 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
         hole_reference: ``(views, T_world_part)`` of the run's first frame and its given pose (the
             same for a fresh and a resumed run): where the background model holds the subject
             there, the silhouette checks ignore it (:meth:`mvtrack.keyframes.KeyFrames.find_holes`).
+        resume_history: with ``resume`` and :attr:`TrackOptions.fill_holes`: ``(views, PoseFrame)`` of
+            the interrupted run's frames before the resumed one (the video from the run's first frame,
+            the output's lines), from which the background behind the subject is learned again
+            (:meth:`mvtrack.keyframes.KeyFrames.replay_background`); without it a resumed run starts
+            again from the first frame's holes.
 
     Returns:
         :class:`TrackSummary` (``frames``: frames written).
@@ -904,9 +917,19 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
     sums: dict[str, float] = {}
     t_start = time.perf_counter()
     pose = pose_from_world(body, init_T)
+    offset = 0   # run frames before the video's first (a resumed run's history)
     if tracker.keyframes is not None:
         tracker.keyframes.start_filler()
-    counter = itertools.count()
+        if resume is not None and tracker.anchors.filler is not None:
+            if resume_history is None:
+                log.warning("track: resuming --fill-holes without the run's history: the background behind "
+                            "the subject is learned again from here (the output will differ from an "
+                            "uninterrupted run's)")
+            else:
+                offset = tracker.keyframes.replay_background(resume_history)
+                log.info("track: %d frames replayed, %d background pixels learned behind the subject", offset,
+                         tracker.anchors.filler.filled)
+    counter = itertools.count(offset)
     blas = threadpool_limits(limits=TRACK_BLAS_THREADS, user_api="blas")
     reader = _Prefetch(video, lambda views: tracker.prepare_frame(views, next(counter)))
     try:
@@ -995,7 +1018,7 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
                 # background: without a recovery (a key-frame re-fit), frames after a loss stay lost
                 res.status = STATUS_LOST
                 res.flags = sorted(set(res.flags) | {"after_loss"})
-            lost = starts_loss(res.status, res.flags)
+            lost = next_loss_state(lost, res.status, res.flags)
             if res.status == STATUS_OK:
                 history = (history + [round(res.residual, 4)])[-RESIDUAL_HISTORY:]  # as written
             prev_pose, pose = pose, new_pose

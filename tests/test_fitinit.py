@@ -608,3 +608,28 @@ def test_a_model_far_from_the_subject_s_size_is_resized_at_the_coarse_level(body
                     FitOptions(fit_body=True), views=v2)
     assert not any(s.level == coarse and s.stage == "body" for s in res2.stages)
     assert fi.BODY_EARLY_IOU > 0
+
+
+def _arm_turned(body, pose, angle: float):
+    """``pose`` with the right upper arm turned by ``angle`` (rad) about its local x axis."""
+    R = pose.R_local.copy()
+    j = body.names.index("upper_arm_r")
+    R[j] = R[j] @ exp_so3(np.array([angle, 0.0, 0.0]))
+    return Pose(R, pose.t_root.copy())
+
+
+def test_the_views_see_the_surface_most_consistently_at_the_true_pose(body, cams, rng):
+    """photo_inconsistency (the limb search's photo term): a limb placed wrongly pairs its pixels with
+    the trunk's or the background's colours in the other views; not monotonic in the angle (an arm
+    turned far pairs other pixels), but every wrong arm is clearly less consistent than the truth."""
+    from mvtrack.fitinit import photo_inconsistency
+
+    pose = walking_pose(body, rng)
+    views, _ = render_views(body, cams, pose, rng)
+    rend = Renderer(body, cams, backend="numba")
+    images = [v.astype(np.float32) for v in views]
+    at = {a: photo_inconsistency(cams, images, rend.render_all(forward_kinematics(body, _arm_turned(body, pose, a))))
+          for a in (0.0, 0.15, 0.3, 0.6, -0.3)}
+    assert all(n > 1000 for _, n in at.values())           # pairs of views that see the same surface point
+    wrong = min(v for a, (v, _) in at.items() if a != 0.0)
+    assert 0.0 < at[0.0][0] < wrong - 0.01 and wrong <= 1.0, at

@@ -168,21 +168,32 @@ def test_track_fill_holes_is_deterministic_and_changes_the_result(cap, tmp_path)
     assert len(learned) == 2 and learned[0] == learned[1] > 100, learned
 
 
-def test_track_fill_holes_resumes(cap, tmp_path):
-    """A ``--fill-holes`` run cut short and resumed completes: the frames before the cut as written,
-    every frame once (what was learned before the cut is learned again from the resumed frame on, so
-    the later frames need not equal an uninterrupted run's)."""
+def test_track_fill_holes_resumes_exactly(cap, tmp_path):
+    """A ``--fill-holes`` run cut short and resumed gives the lines of an uninterrupted run: the resumed
+    run learns again, from the video and the output, what the interrupted one had observed (on this
+    capture the pixels complete their observations after the cut: the counts must carry over)."""
     from click.testing import CliRunner
 
     from mvtrack.cli import main
 
+    def learned(output):
+        return [int(m.group(1)) for m in re.finditer(r"track: (\d+) background pixels learned", output)]
+
     runner = CliRunner()
+    whole = tmp_path / "whole.jsonl"
+    res = runner.invoke(main, ["-v", *track_args(cap, whole, "--fill-holes")])
+    assert res.exit_code == 0, res.output
+    n_whole = learned(res.output)
+    assert len(n_whole) == 1 and n_whole[0] > 100, res.output
     out = tmp_path / "poses.jsonl"
-    res = runner.invoke(main, ["-q", *track_args(cap, out, "--fill-holes", "--frames", "25")])
+    res = runner.invoke(main, ["-v", *track_args(cap, out, "--fill-holes", "--frames", "45")])
     assert res.exit_code == 0, res.output
     first = lines_of(out)
-    res = runner.invoke(main, ["-q", *track_args(cap, out, "--fill-holes", "--resume")])
+    res = runner.invoke(main, ["-v", *track_args(cap, out, "--fill-holes", "--resume")])
     assert res.exit_code == 0, res.output
+    assert "track: 44 frames replayed" in res.output, res.output
+    assert learned(res.output) == n_whole
     lines = lines_of(out)
     assert [x["frame"] for x in lines] == list(range(N_FRAMES))
-    assert lines[:25] == first
+    assert lines[:45] == first
+    assert lines == lines_of(whole)

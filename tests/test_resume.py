@@ -23,6 +23,7 @@ from hypothesis import strategies as st
 from mvtrack.bench.memory import synth_capture
 from mvtrack.cli import main
 from mvtrack.posefile import PoseFrame, PoseReader, parse_pose_line
+from mvtrack.kinematics import forward_kinematics, rest_pose
 from mvtrack.resume import as_written, load_state
 
 N_FRAMES = 60
@@ -220,8 +221,9 @@ def test_resume_keeps_the_loss_state(tmp_path):
     assert all(r["status"] == "ok" for r in rows[:10])
     back = next((k for k in range(10, len(rows)) if rows[k]["status"] == "ok"), len(rows))
     assert back > 15 and (back == len(rows) or "recovered" in rows[back]["flags"])
+    # (an ill-conditioned frame during the loss is written diverged: it neither starts nor ends it)
     assert all({"after_loss", "refit_failed", "residual_high", "few_equations"} & set(r.get("flags", []))
-               for r in rows[10:back])
+               or (r["status"] == "diverged" and "ill_conditioned" in r["flags"]) for r in rows[10:back])
     part.write_text("".join(open(whole, encoding="utf-8").read().splitlines(keepends=True)[:15]))
     assert load_state(part, _body(), 0).lost
     assert runner.invoke(main, ["-q", *track_args(cap, part, "--resume")]).exit_code == 0
@@ -306,3 +308,32 @@ def test_a_ctrl_c_that_python_drops_still_stops_the_command():
     assert restored is before
     assert exc.value.code == 130 and "not reached" not in seen
     assert seen["handler"] is not before
+
+
+def test_an_ill_conditioned_frame_neither_starts_nor_ends_a_loss():
+    from mvtrack.tracker import STATUS_DIVERGED, STATUS_LOST, next_loss_state
+
+    ill = ["ill_conditioned", "step_clamped"]
+    assert not next_loss_state(False, STATUS_DIVERGED, ill)      # starts none ...
+    assert next_loss_state(True, STATUS_DIVERGED, ill)           # ... ends none (only an ok frame does)
+    assert next_loss_state(False, STATUS_DIVERGED, ill + ["residual_grew"])
+    assert next_loss_state(False, STATUS_LOST, ["residual_high"])
+    assert not next_loss_state(True, "ok", ["recovered", "refit"])
+    assert not next_loss_state(True, "degraded", ["recovered", "silhouette_mismatch"])   # ok to the policy
+
+
+def test_the_resumed_loss_state_goes_back_through_ill_conditioned_frames(tmp_path):
+    """load_state follows the loss over the lines: lost, then ill-conditioned frames, is still lost."""
+    from mvtrack.posefile import PoseWriter
+
+    body = _body()
+    T = forward_kinematics(body, rest_pose(body))
+    path = tmp_path / "p.jsonl"
+    rows = [("ok", [], True), ("ok", [], False), ("lost", ["residual_high"], False),
+            ("diverged", ["ill_conditioned"], False), ("diverged", ["ill_conditioned"], False)]
+    with PoseWriter(path) as w:
+        for k, (st, fl, init) in enumerate(rows):
+            w.write(PoseFrame.from_T(k, k / 30.0, st, body, T, {"residual": 1.0, "flags": fl, "init": init}))
+    assert load_state(path, body, 0).lost
+    path.write_text("".join(open(path, encoding="utf-8").read().splitlines(keepends=True)[:2]))
+    assert not load_state(path, body, 0).lost

@@ -88,6 +88,21 @@ def _background_job(sub, paths, background: tuple) -> _Job:
     return _Job(_load_backgrounds, sub, paths, background)
 
 
+def _history(rig, paths, output, start: int, n: int):
+    """``(views, PoseFrame)`` of the first ``n`` frames of an output being resumed (a generator: the
+    video from the run's first frame ``start`` and the output's lines, read as they are needed)."""
+    from ..posefile import PoseReader
+    from ..video import open_video
+
+    if n <= 0:
+        return
+    with open_video(rig, paths, start=start, max_frames=n) as video:
+        for k, (views, line) in enumerate(zip(video, PoseReader(output, strict=True))):
+            yield views, line
+            if k + 1 >= n:
+                break
+
+
 def _warm_up(body, cameras, T, backend: str) -> None:
     """Load the renderer's compiled kernels from numba's cache (and start LLVM) now, while the
     background decodes: one render of one view, thrown away (results do not depend on it)."""
@@ -222,6 +237,7 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
         with open_video(sub, paths, start=start, max_frames=1) as first:
             hole_reference = (next(iter(first)), init_T)
     state = None
+    history = None
     if resume:
         from ..resume import load_state
 
@@ -245,6 +261,8 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
                      state.n_written, state.frame)
             return
         log.info("%s: resuming after frame %d (%d frames kept)", output, state.frame, state.n_written)
+        if opts.fill_holes and backgrounds is not None:   # what the run learned is learned again (exact)
+            history = _history(sub, paths, output, start, state.n_written - 1)
         init_T, start = state.T, state.frame
     # the foreground masks of lossy video drop the halo beside the outline (TrackOptions.lossy_video)
     opts = replace(opts, lossy_video=not video.lossless)
@@ -266,7 +284,8 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
         try:
             summary = track(sub, body, video, init_T, opts, sink, first_frame=start,
                             progress=progress, resume=state,
-                            backgrounds=backgrounds, hole_reference=hole_reference)
+                            backgrounds=backgrounds, hole_reference=hole_reference,
+                            resume_history=history)
         finally:
             if bar is not None:
                 bar.close()
