@@ -1012,6 +1012,7 @@ class Anchors:
             out.append(per)
         self.templates = out
         self.template_frame = frame
+        self._register = False   # (a request before this registration is served by it)
 
     # ---- the frame solve ------------------------------------------------------------
     def begin(self, T_ref: np.ndarray, renders, skip=None, ref_images=None) -> None:

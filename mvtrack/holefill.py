@@ -12,7 +12,9 @@ Determinism: the foreground masks are computed in the reader thread, ahead of th
 learned at frame ``k`` takes effect in the masks of frame ``k + FILL_LAG`` exactly (the reader waits
 for the solve when it is further ahead: :meth:`HoleFiller.models`), and in the holes the solve uses
 from that frame on, so a run's outcome does not depend on thread timing. What is learned depends on
-the frames tracked so far in this run: a resumed run starts again from the first frame's holes.
+the frames tracked so far in the run, at their written poses and as the key-frame policy trusted them
+(the output holds both): a resumed run observes them again before it goes on
+(:meth:`mvtrack.keyframes.KeyFrames.replay_background`).
 """
 
 from __future__ import annotations

@@ -171,6 +171,13 @@ FILL_DISTRUST = frozenset({"silhouette_mismatch", "silhouette_degraded", "pose_j
                            "recovered", "refit_failed", "retried", "after_loss"})
 
 
+def requests_templates(flags, terms: dict) -> bool:
+    """Did the frame with these written flags and terms ask for the templates to be registered again
+    from it (:meth:`mvtrack.anchors.Anchors.request_templates`: a recovery, an accepted re-fit, a
+    refresh)? The registration itself happens at the next frame's solve, from this frame."""
+    return "recovered" in flags or terms.get("refit") == "accepted" or bool(terms.get("template_refresh"))
+
+
 class KeyFrames:
     """The key-frame policy of one tracker (see the module docstring).
 

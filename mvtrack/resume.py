@@ -93,6 +93,11 @@ class ResumeState:
         truncated: characters of a cut-off last line that were removed.
         recent: (status, flags, terms) of the last :data:`RECENT_RECORDS` frames, oldest first
             (the key-frame policy's state, :class:`mvtrack.keyframes.KeyFrames`).
+        template_frame: the frame the templates in use were registered from
+            (:func:`mvtrack.keyframes.requests_templates`; the run's first frame if none asked), or
+            None when that is the last frame (the resumed run registers them from it, as the
+            uninterrupted one would).
+        template_T: (P, 4, 4) that frame's pose as written, or None.
     """
 
     frame: int
@@ -104,6 +109,8 @@ class ResumeState:
     flags: list = field(default_factory=list)
     truncated: int = 0
     recent: list = field(default_factory=list)
+    template_frame: int | None = None
+    template_T: np.ndarray | None = None
 
 
 def load_state(path: str | os.PathLike, body, start: int, history_len: int | None = None,
@@ -119,6 +126,7 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
             consecutive from ``start``, or it starts from another initial pose.
         OutputError: the file cannot be read or cut.
     """
+    from .keyframes import requests_templates
     from .tracker import RESIDUAL_HISTORY, STATUS_OK, next_loss_state, policy_status
 
     path = os.fspath(path)
@@ -142,6 +150,7 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
     recent: deque = deque(maxlen=RECENT_RECORDS)
     n = 0
     lost = False
+    template = None
     for f in reader:
         want = start + n
         if f.frame != want:
@@ -160,6 +169,8 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
                 raise InputError(f"{path}: line {n + 1}: cannot resume: no residual (not a track output)")
             history.append(float(r))
         lost = next_loss_state(lost, f.status, f.extra.get("flags", []) or [])
+        if n == 0 or requests_templates(f.extra.get("flags", []) or [], f.extra.get("terms", {}) or {}):
+            template = f
         recent.append((policy_status(f.status), list(f.extra.get("flags", []) or []),
                        dict(f.extra.get("terms", {}) or {})))
         prev, last = last, f
@@ -169,4 +180,6 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
     return ResumeState(frame=last.frame, n_written=n, T=last.T_array(body, path),
                        T_prev=None if prev is None else prev.T_array(body, path), history=list(history),
                        lost=lost,
-                       flags=list(last.extra.get("flags", [])), truncated=cut, recent=list(recent))
+                       flags=list(last.extra.get("flags", [])), truncated=cut, recent=list(recent),
+                       template_frame=None if template is last else template.frame,
+                       template_T=None if template is last else template.T_array(body, path))

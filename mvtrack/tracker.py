@@ -161,7 +161,8 @@ class TrackOptions:
             (:attr:`mvtrack.video.VideoSource.lossless`).
         fill_holes: learn the background behind the subject where it leaves a background hole
             (:mod:`mvtrack.holefill`; off by default: it lowered the errors without a background clip
-            on most harness recordings but broke the simulated pitch; a resumed run is not exact).
+            on most harness recordings but broke the simulated pitch; a resumed run learns it again
+            from ``resume_history``, see :func:`track`).
     """
 
     iterations: int = 3
@@ -425,6 +426,16 @@ class Tracker:
             raise InputError(f"expected {len(self.cameras)} views per frame, got {len(views)}")
         und = [u(v) for v, u in zip(views, self.undistort)]
         return [to_grey(v) for v in und], self.anchors.prepare(und, index)
+
+    def register_templates_from(self, views, T_world_part: np.ndarray, frame: int | None = None) -> None:
+        """Register the templates from one frame's views (as recorded) at its written pose, as the
+        solve of the frame after it would have (a resumed run: :func:`track`'s ``resume_template``)."""
+        greys, _ = self.prepare_frame(views)
+        images = [ViewImages(c, self.levels) for c in self.cameras]
+        for im, grey in zip(images, greys):
+            im.fill(grey)
+        T_ref = self.math.fk(pose_from_world(self.body, np.asarray(T_world_part, float)))
+        self.anchors.register_templates(T_ref, self.renderer.render_all(T_ref), images, frame)
 
     def load_frame(self, prepared) -> None:
         """Load what :meth:`prepare_frame` gave into the 'next' buffers."""
@@ -866,7 +877,7 @@ class TrackSummary:
 
 def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = TrackOptions(), sink=None,
           first_frame: int = 0, renderer=None, progress=None, resume=None, backgrounds=None,
-          hole_reference=None, resume_history=None) -> TrackSummary:
+          hole_reference=None, resume_history=None, resume_template=None) -> TrackSummary:
     """Track ``body`` through ``video`` from the initial pose ``init_T``.
 
     Args:
@@ -894,6 +905,10 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
             the output's lines), from which the background behind the subject is learned again
             (:meth:`mvtrack.keyframes.KeyFrames.replay_background`); without it a resumed run starts
             again from the first frame's holes.
+        resume_template: with ``resume`` and :attr:`TrackOptions.template`: the views (as recorded) of
+            ``resume.template_frame``, from which the templates the interrupted run was using are
+            registered again (at its written pose ``resume.template_T``); without them a resumed run
+            registers the templates from its first frame.
 
     Returns:
         :class:`TrackSummary` (``frames``: frames written).
@@ -917,6 +932,13 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
     sums: dict[str, float] = {}
     t_start = time.perf_counter()
     pose = pose_from_world(body, init_T)
+    if resume is not None and tracker.anchors is not None and tracker.anchors.template_on \
+            and resume.template_T is not None:
+        if resume_template is None:
+            log.warning("track: resuming --template without the frame its templates came from: they are "
+                        "registered from here (the output will differ from an uninterrupted run's)")
+        else:
+            tracker.register_templates_from(resume_template, resume.template_T, resume.template_frame)
     offset = 0   # run frames before the video's first (a resumed run's history)
     if tracker.keyframes is not None:
         tracker.keyframes.start_filler()

@@ -337,3 +337,27 @@ def test_the_resumed_loss_state_goes_back_through_ill_conditioned_frames(tmp_pat
     assert load_state(path, body, 0).lost
     path.write_text("".join(open(path, encoding="utf-8").read().splitlines(keepends=True)[:2]))
     assert not load_state(path, body, 0).lost
+
+
+@pytest.mark.parametrize("cut", [30, 45])
+def test_track_template_resumes_exactly(cap, tmp_path, cut):
+    """``--template`` cut short and resumed gives the lines of an uninterrupted run: the resumed run
+    registers the templates again from the frame the interrupted one had them from (the last frame
+    that asked for them: a recovery, an accepted re-fit, a refresh), at its written pose."""
+    whole, out = tmp_path / "whole.jsonl", tmp_path / "part.jsonl"
+    assert runner_ok(track_args(cap, whole, "--template"))
+    rows = lines_of(whole)
+    assert runner_ok(track_args(cap, out, "--template", "--frames", str(cut)))
+    state = load_state(out, _body(), 0)
+    if cut == 30:   # the case that needs the registration again: templates from a frame inside the kept part
+        assert state.template_frame is not None and 0 < state.template_frame < cut - 1, state.template_frame
+    else:           # the last kept frame asked for them itself: the resumed run registers them from it
+        assert state.template_frame is None and rows[cut - 1]["terms"].get("template_refresh")
+    assert runner_ok(track_args(cap, out, "--template", "--resume"))
+    assert lines_of(out) == rows
+
+
+def runner_ok(args) -> bool:
+    res = CliRunner().invoke(main, ["-q", *args])
+    assert res.exit_code == 0, res.output
+    return True

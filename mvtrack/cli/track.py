@@ -155,8 +155,8 @@ def _warm_up(body, cameras, T, backend: str) -> None:
                    "or a frame is not ok; a successful re-fit recovers a lost track [default: see README].")
 @click.option("--fill-holes/--no-fill-holes", default=None,
               help="Learn the background behind the subject where it leaves a background hole (a temporal "
-                   "median that holds the subject) while tracking; a resumed run is then not exact "
-                   "[default: off].")
+                   "median that holds the subject) while tracking; --resume learns it again from the video "
+                   "and the output [default: off].")
 @click.option("--background", multiple=True,
               help="Background of the silhouettes: a clip or image(s) of the empty scene (quad: one; separate: "
                    "one per camera; repeat the option) [default: temporal median of the video].")
@@ -237,7 +237,7 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
         with open_video(sub, paths, start=start, max_frames=1) as first:
             hole_reference = (next(iter(first)), init_T)
     state = None
-    history = None
+    history = template_views = None
     if resume:
         from ..resume import load_state
 
@@ -263,6 +263,9 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
         log.info("%s: resuming after frame %d (%d frames kept)", output, state.frame, state.n_written)
         if opts.fill_holes and backgrounds is not None:   # what the run learned is learned again (exact)
             history = _history(sub, paths, output, start, state.n_written - 1)
+        if opts.template and state.template_frame is not None:   # the templates the run was using
+            with open_video(sub, paths, start=state.template_frame, max_frames=1) as one:
+                template_views = next(iter(one))
         init_T, start = state.T, state.frame
     # the foreground masks of lossy video drop the halo beside the outline (TrackOptions.lossy_video)
     opts = replace(opts, lossy_video=not video.lossless)
@@ -285,7 +288,7 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
             summary = track(sub, body, video, init_T, opts, sink, first_frame=start,
                             progress=progress, resume=state,
                             backgrounds=backgrounds, hole_reference=hole_reference,
-                            resume_history=history)
+                            resume_history=history, resume_template=template_views)
         finally:
             if bar is not None:
                 bar.close()
