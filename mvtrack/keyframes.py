@@ -243,6 +243,14 @@ class KeyFrames:
         h = [v for v in self.long_iou if v is not None]
         return float(np.quantile(h, IOU_REFERENCE_QUANTILE)) if len(h) >= IOU_HISTORY else -np.inf
 
+    def _long_mismatch(self, mean: float) -> bool:
+        """Is an overlap ``mean`` more than :data:`LONG_MISMATCH_DROP` below what good fits reached over
+        the long memory? Not while --fill-holes fills the holes (:mod:`mvtrack.holefill`): the overlaps
+        of 20 s ago were measured against other silhouettes, and a frame so flagged is not trusted to
+        learn from (:data:`FILL_DISTRUST`), which stopped the learning (measured: docs/robustness.md,
+        Session 8)."""
+        return self.tracker.anchors.filler is None and mean < self.reference_long - LONG_MISMATCH_DROP
+
     def _ok_values(self, key: str, records=None) -> list:
         vals = [t.get(key) for st, fl, t in (self.records if records is None else records) if st == "ok"]
         return [v for v in vals if isinstance(v, (int, float))][-IOU_HISTORY:]
@@ -630,7 +638,7 @@ class KeyFrames:
             # below what a re-fit must reach to recover a frame, and no re-fit reached it: written degraded
             # (the policy goes on as with an ok frame: what a re-fit could not mend, a loss would not either)
             flags.add(FLAG_MISMATCH)
-        if MISMATCH_STATUS and res.status == STATUS_OK and mean < self.reference_long - LONG_MISMATCH_DROP:
+        if MISMATCH_STATUS and res.status == STATUS_OK and self._long_mismatch(mean):
             flags.add(FLAG_MISMATCH)   # a wrong pose that lasts (the recent reference has followed it)
         res.terms["iou"] = mean if np.isfinite(mean) else None
         res.terms["iou_min"] = worst if np.isfinite(worst) else None

@@ -68,3 +68,11 @@ def test_a_resumed_policy_has_the_state_of_the_uninterrupted_one(fps, rng):
     assert list(resumed.long_iou) == list(live.long_iou)
     assert live.long_iou.maxlen <= RECENT_RECORDS
     assert resumed.reference_long == live.reference_long
+
+
+def test_the_long_memory_is_not_consulted_while_the_holes_fill():
+    pol = _policy(60.0)
+    pol.restore(_records(np.concatenate([np.full(900, 0.95), np.full(300, 0.86)])))
+    assert pol._long_mismatch(0.86) and not pol._long_mismatch(0.9)
+    pol.tracker.anchors.filler = object()   # --fill-holes learning the background in the holes
+    assert not pol._long_mismatch(0.86)
