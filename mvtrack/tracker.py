@@ -948,6 +948,8 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
                             "the subject is learned again from here (the output will differ from an "
                             "uninterrupted run's)")
             else:
+                log.info("track: learning the background behind the subject again from the %d frames before "
+                         "the resumed one", resume.n_written - 1)
                 offset = tracker.keyframes.replay_background(resume_history)
                 log.info("track: %d frames replayed, %d background pixels learned behind the subject", offset,
                          tracker.anchors.filler.filled)
