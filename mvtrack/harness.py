@@ -92,7 +92,7 @@ def configurations(defaults=None) -> dict:
         "+edges": replace(off, edges=True),
         "defaults": d,
         NO_CLIP: d,
-        NO_CLIP_FILL: replace(d, fill_holes=True),
+        NO_CLIP_HOLES: replace(d, fill_holes=False),
     }
 
 
@@ -100,13 +100,14 @@ def configurations(defaults=None) -> dict:
 #: video itself (checked against the first frame, see :meth:`mvtrack.keyframes.KeyFrames.find_holes`),
 #: as ``mvtrack track`` does without ``--background``.
 NO_CLIP = "no clip (median bg)"
-#: ... with the holes filled while tracking (``--fill-holes``, :mod:`mvtrack.holefill`).
-NO_CLIP_FILL = "no clip + fill holes"
+#: ... with the holes kept, not filled while tracking (``--no-fill-holes``; :mod:`mvtrack.holefill`
+#: fills them by default since session 8).
+NO_CLIP_HOLES = "no clip, holes kept"
 
 
 def background_of(config: str) -> str:
     """The background model a configuration is tracked with (:func:`backgrounds`)."""
-    return "median" if config in (NO_CLIP, NO_CLIP_FILL) else "clip"
+    return "median" if config in (NO_CLIP, NO_CLIP_HOLES) else "clip"
 
 
 # ---------------------------------------------------------------------------
@@ -430,7 +431,7 @@ def main(argv=None) -> int:
         want = [c.strip() for c in args.configs.split(",")]
         cfgs = {k: v for k, v in cfgs.items() if k in want}
     else:   # an option that is off is measured when asked for
-        cfgs.pop(NO_CLIP_FILL)
+        cfgs.pop(NO_CLIP_HOLES)
     panels, rows = [], []
     for sc in chosen:
         folder = ensure_recording(sc, args.data)

@@ -38,8 +38,12 @@ FILL_EVERY = 5
 #: error, mm; docs/robustness.md): on the punch, spin, pitch and MJPG punch (14.2, 17.4, 36.0, 20.8
 #: with the holes kept), 6 px with 3 observations every 3 frames gave 37.3, 38.6, 36.4, 16.6; 10 px
 #: with 4 every 5: 22.0, 15.9, 36.1, 32.8; 2 px with 4 every 5: 20.2, 10.0, 10.5, 15.5, and on all
-#: 12 runs without a clip a sum of 134.7 against 188.5.
-FILL_MARGIN_PX = 2
+#: 12 runs without a clip a sum of 134.7 against 188.5 (session 6). Session 8, the runs reproducible
+#: and the long memory's rule off while filling: 2 px broke the paper 3.3 pitch (33.0 mm against 8.9
+#: with the holes kept), 4 px the spin (49.9 mm, a frame over 100); 3 px: every one of the 13 no-clip
+#: harness runs under 30 mm with no frame over 100 mm (the 12 short ones' sum 149.2 against 188.9,
+#: the 3000-frame sequence 12.1 mm against 33.8), the paper pitch 9.4 mm (docs/robustness.md).
+FILL_MARGIN_PX = 3
 #: Frames from a frame's observations to the first masks that use them (at least 2: the solve of a
 #: frame waits for the masks of the next one; more than the reader's lead, so it seldom waits).
 FILL_LAG = 8

@@ -160,9 +160,10 @@ class TrackOptions:
             ``mvtrack track`` sets it from the video's codec
             (:attr:`mvtrack.video.VideoSource.lossless`).
         fill_holes: learn the background behind the subject where it leaves a background hole
-            (:mod:`mvtrack.holefill`; off by default: it lowered the errors without a background clip
-            on most harness recordings but broke the simulated pitch; a resumed run learns it again
-            from ``resume_history``, see :func:`track`).
+            (:mod:`mvtrack.holefill`; on by default since session 8: without a background clip it
+            lowered the harness recordings' errors and took the 3000-frame sequence from 33.8 to
+            12.1 mm, docs/robustness.md; a resumed run learns it again from ``resume_history``,
+            see :func:`track`).
     """
 
     iterations: int = 3
@@ -191,7 +192,7 @@ class TrackOptions:
     edges: bool = False
     edge_weight: float = 1.0
     lossy_video: bool = True
-    fill_holes: bool = False
+    fill_holes: bool = True
 
     def __post_init__(self):
         if self.iterations < 1:

@@ -130,15 +130,18 @@ def test_the_reader_waits_for_the_solve_and_close_releases_it(body, rng):
     assert not t2.is_alive()
 
 
-def test_no_filler_with_a_clean_background_or_by_default(body, rng):
+def test_no_filler_with_a_clean_background_or_when_off(body, rng):
     tr, kf, T, pose, views, room, renders = _scene(body, rng, subject_in_background=False, fill_holes=True)
     kf.find_holes(views, T)
     kf.start_filler()
     assert kf.holes is None and tr.anchors.filler is None
-    tr, kf, T, pose, views, room, renders = _scene(body, rng, subject_in_background=True)
+    tr, kf, T, pose, views, room, renders = _scene(body, rng, subject_in_background=True, fill_holes=False)
     kf.find_holes(views, T)
     kf.start_filler()
     assert kf.holes is not None and tr.anchors.filler is None
+    from mvtrack.tracker import TrackOptions
+
+    assert TrackOptions().fill_holes   # on by default (session 8)
 
 
 def test_mismatched_arguments_are_an_error():

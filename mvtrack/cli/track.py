@@ -156,7 +156,7 @@ def _warm_up(body, cameras, T, backend: str) -> None:
 @click.option("--fill-holes/--no-fill-holes", default=None,
               help="Learn the background behind the subject where it leaves a background hole (a temporal "
                    "median that holds the subject) while tracking; --resume learns it again from the video "
-                   "and the output [default: off].")
+                   "and the output [default: on].")
 @click.option("--background", multiple=True,
               help="Background of the silhouettes: a clip or image(s) of the empty scene (quad: one; separate: "
                    "one per camera; repeat the option) [default: temporal median of the video].")
