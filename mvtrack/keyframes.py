@@ -384,10 +384,12 @@ class KeyFrames:
                      100.0 * np.count_nonzero(model & d.mask) / n_model)
         self.holes = holes if any(h is not None for h in holes) else None
         anchors.holes = self.holes
-        if self.holes is not None and not tr.options.fill_holes:
+        if self.holes is not None:
             log.info("track: the silhouettes tell nothing where the subject stood at the first frame (holes in "
-                     "%d views): a clip of the empty scene (--background) gives them back, --fill-holes learns "
-                     "them while tracking (README, Anchoring)", sum(h is not None for h in self.holes))
+                     "%d views): %s; a clip of the empty scene (--background) gives them back (README, Anchoring)",
+                     sum(h is not None for h in self.holes),
+                     "the background there is learned while tracking" if tr.options.fill_holes
+                     else "--fill-holes would learn them while tracking")
 
     def start_filler(self) -> None:
         """Learn the background in the holes while tracking (:mod:`mvtrack.holefill`; the option
