@@ -382,8 +382,7 @@ class KeyFrames:
             log.info("track: %s: the background model holds the subject (%.0f%% of the model at the first frame "
                      "is foreground): its background is the first frame outside the subject", tr.cameras[vi].name,
                      100.0 * np.count_nonzero(model & d.mask) / n_model)
-        self.holes = holes if any(h is not None for h in holes) else None
-        anchors.holes = self.holes
+        self._set_holes(holes)
         if self.holes is not None:
             log.info("track: the silhouettes tell nothing where the subject stood at the first frame (holes in "
                      "%d views): %s; a clip of the empty scene (--background) gives them back (README, Anchoring)",
@@ -414,9 +413,7 @@ class KeyFrames:
         at = index + self.index_offset
         trusted = self._fill_trusted(self.records, at)
         filler.learn(at - 1, trusted and ref is not None, renders, colours, renders[0][0].shape[0] / 240)
-        holes = filler.holes(at)
-        self.holes = holes if any(h is not None for h in holes) else None
-        self.tracker.anchors.holes = self.holes
+        self._set_holes(filler.holes(at))
 
     def _fill_trusted(self, records, index: int) -> bool:
         """Is the frame before run frame ``index`` (its record the last of ``records``) one whose
@@ -463,10 +460,13 @@ class KeyFrames:
             filler.learn(n, self._fill_trusted(records, n + 1), renders, colours, renders[0][0].shape[0] / 240)
             n += 1
         self.index_offset = n
-        holes = filler.holes(n)
-        self.holes = holes if any(h is not None for h in holes) else None
-        tr.anchors.holes = self.holes
+        self._set_holes(filler.holes(n))
         return n
+
+    def _set_holes(self, holes) -> None:
+        """The per view holes (None where a view has none) the overlaps and the solve use now."""
+        self.holes = holes if any(h is not None for h in holes) else None
+        self.tracker.anchors.holes = self.holes
 
     def _has_holes(self) -> bool:
         """Does some view take the model's own silhouette somewhere (a first-frame background's hole)?"""

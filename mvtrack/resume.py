@@ -168,11 +168,11 @@ def load_state(path: str | os.PathLike, body, start: int, history_len: int | Non
             if not isinstance(r, (int, float)) or isinstance(r, bool):
                 raise InputError(f"{path}: line {n + 1}: cannot resume: no residual (not a track output)")
             history.append(float(r))
-        lost = next_loss_state(lost, f.status, f.extra.get("flags", []) or [])
-        if n == 0 or requests_templates(f.extra.get("flags", []) or [], f.extra.get("terms", {}) or {}):
+        flags, terms = list(f.extra.get("flags", []) or []), dict(f.extra.get("terms", {}) or {})
+        lost = next_loss_state(lost, f.status, flags)
+        if n == 0 or requests_templates(flags, terms):
             template = f
-        recent.append((policy_status(f.status), list(f.extra.get("flags", []) or []),
-                       dict(f.extra.get("terms", {}) or {})))
+        recent.append((policy_status(f.status), flags, terms))
         prev, last = last, f
         n += 1
     if last is None:

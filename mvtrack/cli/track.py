@@ -97,10 +97,7 @@ def _history(rig, paths, output, start: int, n: int):
     if n <= 0:
         return
     with open_video(rig, paths, start=start, max_frames=n) as video:
-        for k, (views, line) in enumerate(zip(video, PoseReader(output, strict=True))):
-            yield views, line
-            if k + 1 >= n:
-                break
+        yield from zip(video, PoseReader(output, strict=True))
 
 
 def _warm_up(body, cameras, T, backend: str) -> None:
