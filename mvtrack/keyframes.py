@@ -477,10 +477,7 @@ class KeyFrames:
         if self.tracker.anchors.filler is not None:
             self.tracker.anchors.filler.drop(views)
         if self.holes is not None:
-            self.holes = [None if vi in views else h for vi, h in enumerate(self.holes)]
-            if all(h is None for h in self.holes):
-                self.holes = None
-            self.tracker.anchors.holes = self.holes
+            self._set_holes([None if vi in views else h for vi, h in enumerate(self.holes)])
 
     def _filled(self, masks, renders) -> list:
         """The masks with their holes taking the model's silhouette of ``renders`` (no information there)."""
