@@ -154,6 +154,36 @@ def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, out):
             out[v, u] = s / thr[v, u]
 
 
+@njit(cache=True, nogil=True)
+def _chroma_kernel(view, mean, out):
+    """Chromaticity distortion per pixel, ``cd`` of :func:`mvtrack.silhouette.colour_distortion`
+    bit for bit (float32, its operations in its order; no ``fastmath``): the noise level of a
+    single-frame background is the median of it, and a threshold that moves by one bit moves pixels."""
+    H, W = out.shape
+    one = np.float32(1.0)
+    for v in range(H):
+        for u in range(W):
+            i0 = np.float32(view[v, u, 0])
+            i1 = np.float32(view[v, u, 1])
+            i2 = np.float32(view[v, u, 2])
+            b0 = mean[v, u, 0]
+            b1 = mean[v, u, 1]
+            b2 = mean[v, u, 2]
+            alpha = (i0 * b0 + i1 * b1 + i2 * b2) / (b0 * b0 + b1 * b1 + b2 * b2 + one)
+            d0 = i0 - alpha * b0
+            d1 = i1 - alpha * b1
+            d2 = i2 - alpha * b2
+            out[v, u] = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+
+
+def chroma_distortion(view: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    """(H, W) float32 chromaticity distortion of ``view`` (H, W, 3) against ``mean`` (H, W, 3)
+    float32: ``colour_distortion(view, mean)[1]``, in numba (a tenth of the time)."""
+    out = np.empty(view.shape[:2], np.float32)
+    _chroma_kernel(np.ascontiguousarray(view), np.ascontiguousarray(mean, np.float32), out)
+    return out
+
+
 class ForegroundModel:
     """Per-view background model, precomputed for :meth:`mask` (thread-safe, read-only).
 
@@ -178,7 +208,7 @@ class ForegroundModel:
         """(H, W, 3) uint8 BGR -> (H, W) uint8 0/1 decision before morphology (that of
         :func:`mvtrack.silhouette.raw_foreground`: the score's 3x3 median, the halo next to the
         boundary dropped)."""
-        from .silhouette import RAYLEIGH_MEDIAN, colour_distortion, global_gain, suppress_halo
+        from .silhouette import RAYLEIGH_MEDIAN, global_gain, suppress_halo
 
         opt = self.options
         mean, bb, bnorm = self.mean, self.bb, self.bnorm
@@ -189,8 +219,7 @@ class ForegroundModel:
             bnorm = np.linalg.norm(mean, axis=2).astype(np.float32)
         thr = self.thr
         if thr is None:  # a single-frame background: the noise from this image
-            _, cd = colour_distortion(view, mean)
-            s = max(1.0, float(np.median(cd)) / RAYLEIGH_MEDIAN)
+            s = max(1.0, float(np.median(chroma_distortion(view, mean))) / RAYLEIGH_MEDIAN)
             thr = np.full(self.shape, max(opt.threshold * s, opt.min_difference), np.float32)
         score = np.empty(self.shape, np.float32)
         _score_kernel(np.ascontiguousarray(view), mean, bb, bnorm, thr,

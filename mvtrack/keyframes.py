@@ -121,6 +121,13 @@ REFIT_ITERATIONS = 6
 REFIT_LEVELS = (1, 0)
 #: ... and of a re-fit of a frame that is not ok (levels 2, 1, 0).
 RECOVER_ITERATIONS = 12
+#: The re-fits' levels are counted from the pyramid level nearest above this many rows, not from the
+#: views' own size: views of 480 rows are re-fitted at 240 and 120 rows (level 0 is 320x240 for the
+#: views the levels above were measured on). A re-fit renders every view at every LM trial step, so
+#: its cost grows with the pixels (measured: 0.8 s a re-fit for 6 views of 640x480, against 0.1 s for
+#: 4 of 320x240); at 240 rows a silhouette pixel is about 1.5 cm at 4 m, and the flow equations of
+#: the full-size views align the pose finer after it.
+REFIT_ROWS = 240
 #: Frames between two re-fits of frames that are ok (the cost is bounded; a lost frame is re-fitted
 #: at once).
 REFIT_MIN_GAP = 4
@@ -670,10 +677,11 @@ class KeyFrames:
         if not use:
             return pose, np.full(len(masks), np.nan)
         try:
-            opts = FitOptions.refine(levels=REFIT_LEVELS, schedule=(("all",),) * len(REFIT_LEVELS),
-                                     iterations={"all": REFIT_ITERATIONS})
+            k = refit_level_offset([tr.cameras[vi] for vi in use])   # the levels from REFIT_ROWS
+            opts = FitOptions.refine(levels=tuple(lev + k for lev in REFIT_LEVELS),
+                                     schedule=(("all",),) * len(REFIT_LEVELS), iterations={"all": REFIT_ITERATIONS})
             if strong:  # a lost frame: from a quarter of the resolution up, more steps
-                opts = FitOptions.refine(levels=(2, 1, 0), schedule=(("all",),) * 3,
+                opts = FitOptions.refine(levels=(2 + k, 1 + k, k), schedule=(("all",),) * 3,
                                          iterations={"all": RECOVER_ITERATIONS})
             if search:  # ... and after a failed one, fit-init's random search over each limb's joints
                 opts = opts.replace(schedule=(("all",), ("search", "all"), ("all",)),
@@ -685,6 +693,17 @@ class KeyFrames:
             return pose, np.full(len(masks), np.nan)
         new_pose = Pose(np.array(fit.pose.R_local), np.array(fit.pose.t_root))
         return new_pose, self.ious(new_pose, masks)
+
+
+def refit_level_offset(cameras) -> int:
+    """Pyramid levels from the views to the re-fits' level 0: the deepest level with at least
+    :data:`REFIT_ROWS` rows in the smallest view (0 for views of up to 2 x REFIT_ROWS - 1 rows)."""
+    rows = min(int(c.height) for c in cameras)
+    k = 0
+    while rows // 2 >= REFIT_ROWS:
+        rows //= 2
+        k += 1
+    return k
 
 
 def _disc(radius: float) -> np.ndarray:

@@ -19,6 +19,7 @@ from typing import Sequence
 
 import cv2
 import numpy as np
+from numba import njit
 
 from .errors import InputError
 
@@ -100,6 +101,50 @@ def sample_indices(n_frames: int, n_samples: int = MEDIAN_SAMPLES) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n_frames - 1, k)})
 
 
+@njit(cache=True, nogil=True)
+def _median_mad_kernel(stack, med, mad):
+    """Per pixel and channel the median of ``stack`` (n, H, W, C) float32 over its frames into ``med``
+    (H, W, C), and per pixel the largest channel's median absolute deviation into ``mad`` (H, W):
+    ``np.median(stack, axis=0)`` and ``np.median(|stack - med|, axis=0).max(axis=2)`` bit for bit
+    (the middle element, or the float32 mean of the two middle ones), in less time (numpy's
+    partition along the first axis strides through memory). The samples are sorted by insertion
+    (n is small); the sorted deviations are the merge of the two sides of the median."""
+    n, H, W, C = stack.shape
+    buf = np.empty(n, np.float32)
+    dev = np.empty(n, np.float32)
+    two = np.float32(2.0)
+    half = n // 2
+    for v in range(H):
+        for u in range(W):
+            worst = np.float32(-np.inf)
+            for c in range(C):
+                for k in range(n):
+                    x = stack[k, v, u, c]
+                    j = k
+                    while j > 0 and buf[j - 1] > x:
+                        buf[j] = buf[j - 1]
+                        j -= 1
+                    buf[j] = x
+                m = buf[half] if n % 2 == 1 else (buf[half - 1] + buf[half]) / two
+                med[v, u, c] = m
+                # deviations in ascending order: m - buf[lo], lo going down; buf[hi] - m, hi going up
+                hi = 0
+                while hi < n and buf[hi] < m:
+                    hi += 1
+                lo = hi - 1
+                for k in range(half + 1):
+                    if lo < 0 or (hi < n and buf[hi] - m <= m - buf[lo]):
+                        dev[k] = buf[hi] - m
+                        hi += 1
+                    else:
+                        dev[k] = m - buf[lo]
+                        lo -= 1
+                d = dev[half] if n % 2 == 1 else (dev[half - 1] + dev[half]) / two
+                if d > worst:
+                    worst = d
+            mad[v, u] = worst
+
+
 def background_from_frames(frames: Sequence[np.ndarray]) -> Background:
     """Per-pixel temporal median of ``frames`` (each (H, W, 3) uint8) of one view.
 
@@ -114,11 +159,12 @@ def background_from_frames(frames: Sequence[np.ndarray]) -> Background:
     stack = np.stack([np.asarray(f, np.float32) for f in frames])
     if stack.ndim != 4 or stack.shape[-1] != 3:
         raise InputError(f"background: expected (H, W, 3) colour frames, got {stack.shape[1:]}")
-    med = np.median(stack, axis=0)
     if len(frames) < 3:
-        return Background(med.astype(np.float32), None)
-    mad = np.median(np.abs(stack - med[None]), axis=0).max(axis=2)
-    return Background(med.astype(np.float32), (MAD_TO_SIGMA * mad).astype(np.float32))
+        return Background(np.median(stack, axis=0).astype(np.float32), None)
+    med = np.empty(stack.shape[1:], np.float32)
+    mad = np.empty(stack.shape[1:3], np.float32)
+    _median_mad_kernel(stack, med, mad)
+    return Background(med, (MAD_TO_SIGMA * mad).astype(np.float32))
 
 
 def colour_distortion(frame: np.ndarray, bg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -331,8 +331,9 @@ class PoseMath:
 class ViewImages:
     """The pyramid of one view's frame: per level an interleaved (h, w, 3) float32 stack."""
 
-    def __init__(self, camera: Camera, levels: int):
-        self.cameras = [level_camera(camera, lev) for lev in range(levels)]
+    def __init__(self, camera: Camera, levels: int, level_cameras: list[Camera] | None = None):
+        self.cameras = level_cameras if level_cameras is not None else \
+            [level_camera(camera, lev) for lev in range(levels)]
         self.stacks = [np.zeros((c.height, c.width, 3), np.float32) for c in self.cameras]
         self.std = 0.0
 
@@ -376,6 +377,7 @@ class Tracker:
             renderer = Renderer(body, self.cameras, backend=options.backend)
         self.renderer = renderer
         self.images = [[ViewImages(c, self.levels) for c in self.cameras] for _ in range(2)]
+        self._level_cameras = [im.cameras for im in self.images[0]]
         self._cur = 0
         self.bufs = [[eq.PointBuffer(c.size, 2**lev, len(body.parts)) for lev in range(self.levels)]
                      for c in self.cameras]
@@ -419,29 +421,33 @@ class Tracker:
         return [und(to_grey(view)) for view, und in zip(views, self.undistort)]
 
     def prepare_frame(self, views, index: int | None = None):
-        """A frame's views -> (grey images, the absolute terms' data) (thread-safe; no tracker state).
+        """A frame's views -> (per view :class:`ViewImages`, the absolute terms' data) (thread-safe;
+        no tracker state: the pyramids are new buffers, built in the reader thread beside the solve).
         ``index``: the run frame (0: the first; see :meth:`mvtrack.anchors.Anchors.prepare`)."""
         if self.anchors is None or not self.anchors.needs_colour:
-            return self.prepare(views), None
+            return self._pyramids(self.prepare(views)), None
         if len(views) != len(self.cameras):
             raise InputError(f"expected {len(self.cameras)} views per frame, got {len(views)}")
         und = [u(v) for v, u in zip(views, self.undistort)]
-        return [to_grey(v) for v in und], self.anchors.prepare(und, index)
+        return self._pyramids([to_grey(v) for v in und]), self.anchors.prepare(und, index)
+
+    def _pyramids(self, greys) -> list[ViewImages]:
+        out = [ViewImages(c, self.levels, lc) for c, lc in zip(self.cameras, self._level_cameras)]
+        for im, grey in zip(out, greys):
+            im.fill(grey)
+        return out
 
     def register_templates_from(self, views, T_world_part: np.ndarray, frame: int | None = None) -> None:
         """Register the templates from one frame's views (as recorded) at its written pose, as the
         solve of the frame after it would have (a resumed run: :func:`track`'s ``resume_template``)."""
-        greys, _ = self.prepare_frame(views)
-        images = [ViewImages(c, self.levels) for c in self.cameras]
-        for im, grey in zip(images, greys):
-            im.fill(grey)
+        images, _ = self.prepare_frame(views)
         T_ref = self.math.fk(pose_from_world(self.body, np.asarray(T_world_part, float)))
         self.anchors.register_templates(T_ref, self.renderer.render_all(T_ref), images, frame)
 
     def load_frame(self, prepared) -> None:
-        """Load what :meth:`prepare_frame` gave into the 'next' buffers."""
-        greys, aux = prepared
-        self.load_grey(greys)
+        """Take what :meth:`prepare_frame` gave as the 'next' frame."""
+        images, aux = prepared
+        self.images[1 - self._cur] = images
         if self.anchors is not None:
             self.anchors.load(aux)
 

@@ -201,6 +201,17 @@ def test_fast_foreground_equals_the_silhouette_module(rng):
     assert box is None and not m1.any() and not clean_mask(specks).any()
 
 
+def test_chroma_kernel_equals_colour_distortion_bit_for_bit(rng):
+    """The single-frame background's noise is a median of the distortion: the kernel's values are
+    numpy's float32 ones exactly (random colours, and a gained background as the model passes it)."""
+    from mvtrack.silhouette import colour_distortion
+
+    view = rng.integers(0, 256, (61, 83, 3)).astype(np.uint8)
+    for mean in (rng.uniform(0, 255, (61, 83, 3)).astype(np.float32),
+                 np.ascontiguousarray(view.astype(np.float32) * np.float32(1.0137)), np.zeros((61, 83, 3), np.float32)):
+        np.testing.assert_array_equal(A.chroma_distortion(view, mean), colour_distortion(view, mean)[1])
+
+
 def test_fast_foreground_equals_the_silhouette_module_under_a_gain(rng):
     """A brightened or recoloured frame (automatic exposure, white balance): the fast path makes the
     reference's decision, with a background model and with a single background image."""

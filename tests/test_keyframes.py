@@ -76,3 +76,23 @@ def test_the_long_memory_is_not_consulted_while_the_holes_fill():
     assert pol._long_mismatch(0.86) and not pol._long_mismatch(0.9)
     pol.tracker.anchors.filler = object()   # --fill-holes learning the background in the holes
     assert not pol._long_mismatch(0.86)
+
+
+def test_refit_levels_count_from_refit_rows():
+    """Re-fits work from about REFIT_ROWS rows whatever the views' size: the offset is the deepest
+    pyramid level of the smallest view that keeps at least REFIT_ROWS rows."""
+    from types import SimpleNamespace
+
+    from mvtrack.keyframes import REFIT_ROWS, refit_level_offset
+
+    def cams(*rows):
+        return [SimpleNamespace(height=r) for r in rows]
+
+    assert REFIT_ROWS == 240
+    assert refit_level_offset(cams(240)) == 0
+    assert refit_level_offset(cams(120)) == 0
+    assert refit_level_offset(cams(479)) == 0
+    assert refit_level_offset(cams(480)) == 1
+    assert refit_level_offset(cams(720)) == 1
+    assert refit_level_offset(cams(1080)) == 2
+    assert refit_level_offset(cams(1080, 480)) == 1     # the smallest view decides

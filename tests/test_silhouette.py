@@ -59,6 +59,23 @@ def test_temporal_median_removes_a_moving_subject(rng):
     assert background_from_frames(frames[:1]).sigma is None
 
 
+def test_background_median_kernel_equals_numpy(rng):
+    """The per-pixel median and MAD of the samples are numpy's bit for bit: odd and even counts,
+    ties (a static background repeats its values), the fewest frames with a noise estimate."""
+    from mvtrack.silhouette import MAD_TO_SIGMA
+
+    for n in (3, 4, 15, 16):
+        frames = [rng.integers(0, 256, (13, 17, 3)).astype(np.uint8) for _ in range(n)]
+        frames[1][:5] = frames[0][:5]                                # ties
+        stack = np.stack([f.astype(np.float32) for f in frames])
+        med = np.median(stack, axis=0)
+        mad = np.median(np.abs(stack - med[None]), axis=0).max(axis=2)
+        model = background_from_frames(frames)
+        np.testing.assert_array_equal(model.mean, med)
+        np.testing.assert_array_equal(model.sigma, (MAD_TO_SIGMA * mad).astype(np.float32))
+        assert model.mean.dtype == np.float32 and model.sigma.dtype == np.float32
+
+
 def test_background_errors():
     with pytest.raises(InputError, match="no frames"):
         background_from_frames([])
