@@ -18,7 +18,10 @@ project's own renderer and back-projected). Tables:
   ``--no-refit``; and its start-up split (the ``start-up`` log line of
   ``mvtrack track``: imports, body meshes, background model, first frame with
   the numba cache loads), warm (the body's meshes from the mesh cache of
-  :mod:`mvtrack.body`, as from the second run on) and with an empty mesh cache.
+  :mod:`mvtrack.body`, as from the second run on) and with an empty mesh cache;
+* large views: the whole process on ``mvtrack simulate``'s punch seen by 6 views of
+  640x480 (one MJPG video each, no clip: the first-frame backgrounds and the hole
+  filling in use), with its accuracy.
 
 ``MVTRACK_BENCH_BASELINE=DIR`` (a source tree, e.g. a ``git worktree`` of an
 older commit) also runs the process rows with that tree's code, interleaved with
@@ -276,6 +279,55 @@ def run(report) -> None:
     if os.environ.get(ENV_PARTS, "").strip() != "process":
         _inprocess_tables(report, body, cams4, Ts, rend4, views4)
     _process_tables(report, body, Ts, views4)
+    _large_views_table(report)
+
+
+#: The large-views row: ``mvtrack simulate`` of a punch seen by LARGE_CAMERAS views of LARGE_SIZE, one MJPG
+#: video per camera, tracked with the defaults and no clip of the empty scene (the subject starts in place:
+#: the temporal median holds it, the first-frame backgrounds and the hole filling are in use).
+LARGE_CAMERAS = 6
+LARGE_SIZE = "640x480"
+LARGE_FRAMES = 60
+
+
+def _large_views_table(report) -> None:
+    from ..evaluate import evaluate
+    from ..body import load_body
+    from ..posefile import PoseReader
+
+    baseline = os.environ.get(ENV_BASELINE) or None
+    trees = [("this tree", None)] + ([(f"baseline {_describe(baseline)}", baseline)] if baseline else [])
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="mvtrack-bench-large-") as tmp:
+        rec = os.path.join(tmp, "rec")
+        subprocess.run([sys.executable, "-m", "mvtrack", "simulate", "-o", rec, "--motion", "punch",
+                        "--frames", str(LARGE_FRAMES), "--cameras", str(LARGE_CAMERAS), "--size", LARGE_SIZE,
+                        "--layout", "separate", "--codec", "mjpg", "--calibration", "none"], check=True,
+                       timeout=PROCESS_TIMEOUT_S, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                       env=dict(os.environ, MVTRACK_PROGRESS="0"))
+        from ..rig import load_rig
+
+        rig = load_rig(os.path.join(rec, "rig.yaml"))
+        videos = [os.path.join(rec, f"video_{c.name}.avi") for c in rig.cameras]
+        body = load_body(os.path.join(rec, "body.yaml"))
+        truth = list(PoseReader(os.path.join(rec, "truth.jsonl")))
+        base = [os.path.join(rec, "rig.yaml"), *videos, "--body", os.path.join(rec, "body.yaml"),
+                "--init", os.path.join(rec, "init.jsonl")]
+        load = os.getloadavg()[0]
+        for name, tree in trees:   # one run each (a minute apiece); the trees one after the other
+            out = os.path.join(tmp, f"poses_{tree is None}.jsonl")
+            wall, cpu, err = _run_process(base + ["-o", out], tree=tree)
+            s = evaluate(body, list(PoseReader(out)), truth).summary()
+            kf, rf, nref = keyframe_costs(out)
+            rows.append([name, LARGE_FRAMES, wall, LARGE_FRAMES / wall, LARGE_FRAMES / cpu,
+                         startup_split(err).get("total", ""), kf, rf, nref, s["joint_mean_mm"],
+                         s["marker_mean_mm"]])
+    report(f"track: large views, the whole `mvtrack track` process: {LARGE_CAMERAS} views of {LARGE_SIZE}, one MJPG "
+           f"video each, `mvtrack simulate --motion punch`, defaults, no clip of the empty scene "
+           f"(load average {load:.1f} on {os.cpu_count()} CPUs)",
+           ["code", "frames", "wall (s)", "frames/s (wall)", "frames/s (CPU time, all threads)",
+            "start-up (s, logged)", "key frames ms/frame", "re-fits ms/frame", "re-fits",
+            "joint error mean (mm)", "distal marker error mean (mm)"], rows)
 
 
 def _inprocess_tables(report, body, cams4, Ts, rend4, views4) -> None:
@@ -309,8 +361,9 @@ def _inprocess_tables(report, body, cams4, Ts, rend4, views4) -> None:
     report(f"track: frames/s in process and time per frame (ms), {SIZE[0]}x{SIZE[1]} views, "
            f"{FRAMES_INPROCESS} frames, 39 parameters (load average {os.getloadavg()[0]:.1f} on "
            f"{os.cpu_count()} CPUs)",
-           ["cameras", "settings", "frames/s (wall)", "frames/s (CPU time)", "render", "gradients", "build",
-            "solve", "io", "grey+undistort (reader thread)", "sum"], rows)
+           ["cameras", "settings", "frames/s (wall)", "frames/s (CPU time)", "render",
+            "gradients (hand-over of the reader's pyramids)", "build", "solve", "io",
+            "grey+undistort+pyramids+masks (reader thread)", "sum"], rows)
 
 
 def _process_tables(report, body, Ts, views4) -> None:
