@@ -28,6 +28,7 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -378,6 +379,9 @@ class Tracker:
         self.renderer = renderer
         self.images = [[ViewImages(c, self.levels) for c in self.cameras] for _ in range(2)]
         self._level_cameras = [im.cameras for im in self.images[0]]
+        #: pyramid buffers the solve is done with, for the reader to fill again (fresh arrays every frame
+        #: cost page faults: measured 10-20 % more CPU time on the bench walk)
+        self._spare: deque = deque()
         self._cur = 0
         self.bufs = [[eq.PointBuffer(c.size, 2**lev, len(body.parts)) for lev in range(self.levels)]
                      for c in self.cameras]
@@ -432,7 +436,10 @@ class Tracker:
         return self._pyramids([to_grey(v) for v in und]), self.anchors.prepare(und, index)
 
     def _pyramids(self, greys) -> list[ViewImages]:
-        out = [ViewImages(c, self.levels, lc) for c, lc in zip(self.cameras, self._level_cameras)]
+        try:
+            out = self._spare.pop()      # (a deque's pop and append are atomic: reader and solve threads)
+        except IndexError:
+            out = [ViewImages(c, self.levels, lc) for c, lc in zip(self.cameras, self._level_cameras)]
         for im, grey in zip(out, greys):
             im.fill(grey)
         return out
@@ -447,7 +454,9 @@ class Tracker:
     def load_frame(self, prepared) -> None:
         """Take what :meth:`prepare_frame` gave as the 'next' frame."""
         images, aux = prepared
+        done = self.images[1 - self._cur]   # the frame before the reference: no longer read
         self.images[1 - self._cur] = images
+        self._spare.append(done)
         if self.anchors is not None:
             self.anchors.load(aux)
 
