@@ -509,6 +509,28 @@ def test_cli_errors(recording, tmp_path):
     assert not (tmp_path / "x.jsonl").exists()
 
 
+def test_cli_a_still_subject_without_a_clip_says_what_to_give(recording, tmp_path):
+    """A video whose subject never moves: its temporal median is the subject, no view has foreground;
+    the error says why and what to give."""
+    from mvtrack.rig import load_rig
+    from mvtrack.video import VideoSink, open_video
+
+    rec, _ = recording
+    rig = load_rig(rec / "rig.yaml")
+    first = next(iter(open_video(rig, str(rec / "video.avi"))))
+    sink = VideoSink(rig, str(tmp_path / "still.avi"), codec="ffv1")
+    for _ in range(5):
+        sink.write(first)
+    sink.close()
+    r = run_cli(["fit-init", rec / "rig.yaml", tmp_path / "still.avi", "--body", "configs/body_default.yaml",
+                 "--guess", rec / "guess.yaml", "-o", tmp_path / "x.jsonl"])
+    assert r.exit_code == 6
+    assert r.output.strip().splitlines()[-1] == (
+        "mvtrack fit-init: error: frame 0: no foreground in any view against the video's temporal median, which "
+        "holds a subject that barely moves: give --background with a clip of the empty scene")
+    assert not (tmp_path / "x.jsonl").exists()
+
+
 def test_cli_on_the_shipped_sample(body, tmp_path):
     """make demo's step: the pitch sample from its rough guess (standing, position and heading)."""
     from mvtrack.posefile import read_single_pose

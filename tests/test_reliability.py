@@ -219,6 +219,19 @@ def test_bad_init_pose(cap, body, tmp_path):
     assert error_line(res, 3, "track") == f"{cap['videos'][0]}: not a text (JSONL) file"
 
 
+def test_an_untrusted_initial_pose_is_tracked_with_a_warning(cap, tmp_path):
+    """fit-init writes ``poor_fit`` when the silhouettes did not match: track starts from it, saying so."""
+    line = _init_line(cap)
+    line["status"] = "poor_fit"
+    path = write(tmp_path, "init poor.jsonl", json.dumps(line) + "\n")
+    out = tmp_path / "poses.jsonl"
+    res = cli(*track_args(cap, out, init=path), "--frames", "3")
+    assert res.exit_code == 0, res.output
+    assert (f"mvtrack: {path}: the initial pose (frame 0) has status 'poor_fit': the track starts from a pose "
+            "that is not trusted (fit-init's silhouettes did not match it: check its overlays)") in res.stderr
+    assert "has status" not in cli(*track_args(cap, tmp_path / "p2.jsonl"), "--frames", "3").stderr
+
+
 # ---------------------------------------------------------------------------
 # bad videos (exit 4)
 

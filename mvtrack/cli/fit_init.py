@@ -219,6 +219,12 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
     bgs = [Background(u(b.mean), None if b.sigma is None else u(b.sigma)) for u, b in zip(und, bgs)]
     cams = [u.camera for u in und]
     masks = foreground_masks(views, bgs)
+    if not background and not any(m.any() for m in masks):
+        from ..errors import TrackingError
+
+        raise TrackingError(f"frame {frame}: no foreground in any view against the video's temporal median, "
+                            "which holds a subject that barely moves: give --background with a clip of the "
+                            "empty scene")
 
     if spec is not None:
         if spec.at is None:
@@ -237,8 +243,10 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
     res = fit_pose(cams, body, masks, init, opts, views=views)
     status = "ok" if float(np.mean(res.iou_after)) >= MIN_GOOD_IOU else "poor_fit"
     if status != "ok":
-        log.warning("poor fit: mean silhouette IoU %.2f < %.2f (check the overlays and the guess)",
-                    float(np.mean(res.iou_after)), MIN_GOOD_IOU)
+        log.warning("poor fit: mean silhouette IoU %.2f < %.2f (check the overlays and the guess%s)",
+                    float(np.mean(res.iou_after)), MIN_GOOD_IOU,
+                    "" if background else "; without --background the silhouettes come from the video's "
+                    "temporal median, which holds a subject that barely moves: give a clip of the empty scene")
     elif fit_body_path is None and float(np.mean(res.iou_after)) < MIN_BODY_MATCH_IOU:
         log.warning("mean silhouette IoU %.2f < %.2f: the body may not match the subject's size "
                     "(--fit-body BODY_OUT.yaml fits it; check the overlays)", float(np.mean(res.iou_after)),

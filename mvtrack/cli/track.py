@@ -224,6 +224,10 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
     if init.frame != start:
         log.warning("%s: no pose for frame %d; using the pose of frame %d", reader.source, start, init.frame)
     init_T = init.T_array(body, reader.source)
+    if init.status != "ok" and not resume:
+        log.warning("%s: the initial pose (frame %d) has status '%s': the track starts from a pose that is "
+                    "not trusted (fit-init's silhouettes did not match it: check its overlays)", reader.source,
+                    init.frame, init.status)
     if bg_job is not None:
         _warm_up(body, sub.cameras, init_T, opts.backend)
     marks.append(("initial pose and cache warm-up", time.perf_counter()))
