@@ -10,6 +10,12 @@ order of a quad video. Only one frame per file is held in memory at a time.
   camera's pixels (intrinsics in tile pixels).
 - ``layout.kind: separate``: one video per camera, in rig camera order.
 
+A *folder* given instead of a video file is read as one: its images
+(:data:`IMAGE_EXTENSIONS`; calibration photos, exported frames) in the natural
+order of their names are its frames (PNG, BMP, TIFF: lossless; JPEG: lossy);
+the frame rate is the rig's. Separate folders are synchronised by position:
+the k-th image of every camera's folder is frame k.
+
 A frame whose size does not match the rig, an odd quad size, a file that
 cannot be opened, an empty video and a video that ends before the frame count
 its header declares (or before another camera's video) are
@@ -27,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 from typing import Iterator, Sequence
 
 import numpy as np
@@ -138,6 +145,73 @@ class _Input:
             self.cap = None
 
 
+#: Image files a folder given as a video is read from (calibration photos, exported frames), in the
+#: natural order of their names (``img2`` before ``img10``); the lossless ones (PNG, BMP, TIFF) make a
+#: lossless source.
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+LOSSLESS_IMAGE_EXTENSIONS = (".png", ".bmp", ".tif", ".tiff")
+
+
+def _natural_key(name: str):
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+class _ImageFolder:
+    """A folder of images read as a video (the interface of :class:`_Input`): frame k is the k-th
+    image file in natural order of the names."""
+
+    def __init__(self, path: str):
+        self.path = path
+        names = sorted((n for n in os.listdir(path) if os.path.splitext(n)[1].lower() in IMAGE_EXTENSIONS
+                        and os.path.isfile(os.path.join(path, n))), key=_natural_key)
+        if not names:
+            raise VideoError(f"{path}: is a folder without images ({', '.join(IMAGE_EXTENSIONS)}), not a video")
+        self.files = [os.path.join(path, n) for n in names]
+        first = self._imread(0)
+        self.height, self.width = first.shape[:2]
+        self.n_frames: int | None = len(self.files)
+        self.fps: float | None = None
+        lossless = all(os.path.splitext(f)[1].lower() in LOSSLESS_IMAGE_EXTENSIONS for f in self.files)
+        self.fourcc = "png" if lossless else "jpeg"
+        self._next = 0
+
+    def _imread(self, k: int) -> np.ndarray:
+        cv2 = _cv2()
+        img = cv2.imread(self.files[k], cv2.IMREAD_COLOR)
+        if img is None:
+            raise VideoError(f"{self.files[k]}: cannot read as an image (frame {k} of {self.path})")
+        return img
+
+    def seek(self, start: int) -> None:
+        self._next = int(start)
+
+    def read(self) -> np.ndarray | None:
+        if self.files is None or self._next >= len(self.files):
+            return None
+        img = self._imread(self._next)
+        if (img.shape[1], img.shape[0]) != (self.width, self.height):
+            raise VideoError(f"{self.files[self._next]}: image size {_size_str(img.shape[1], img.shape[0])} "
+                             f"differs from the folder's first image ({_size_str(self.width, self.height)})")
+        self._next += 1
+        return img
+
+    def grab(self) -> bool:
+        if self.files is None or self._next >= len(self.files):
+            return False
+        self._next += 1
+        return True
+
+    def release(self) -> None:
+        self.files = None
+
+
+def _open_input(path: str):
+    """A video file, or a folder of images read as one."""
+    if os.path.isdir(path):
+        return _ImageFolder(path)
+    return _Input(path)
+
+
 def _ended_msg(path: str, index: int, reason: str) -> str:
     last = f"last readable frame {index - 1}" if index > 0 else "no readable frame"
     return f"{path}: ends early at frame {index}: {last}; {reason}"
@@ -205,7 +279,7 @@ class VideoSource:
         inputs: list[_Input] = []
         try:
             for p in self.paths:
-                inputs.append(_Input(p))
+                inputs.append(_open_input(p))
             self._check_sizes(inputs)
             self.total_frames = self._check_counts(inputs)
             if self.total_frames is not None and self.start >= self.total_frames:

@@ -376,6 +376,19 @@ def test_charuco_separate_videos_partial_views(tmp_path):
     assert_accurate(errs, report["cameras"])
     # partial views were used: fewer points than views x corners
     assert any(r["points"] < r["frames_used"] * CHARUCO.n_points for r in report["cameras"])
+    # the same frames as folders of JPEG photos, one per camera (names in natural order, not zero-padded)
+    folders = []
+    for k, cam in enumerate(rig.cameras):
+        folder = tmp_path / f"photos {cam.name}"
+        folder.mkdir()
+        for i, views in enumerate(frames):
+            cv2.imwrite(str(folder / f"IMG_{i}.JPG"), views[k], [cv2.IMWRITE_JPEG_QUALITY, 95])
+        folders.append(folder)
+    res = run_cli(["calibrate", rig_in, *folders, "--target", target, "-o", tmp_path / "photos.yaml", "--json",
+                   "--reference", "cam2", "--reference-frame", str(ref)])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.stdout)
+    assert_accurate(errors_vs_truth(load_rig(tmp_path / "photos.yaml"), rig, poses[ref]), report["cameras"])
 
 
 # ---- symmetric chessboard turned every way -------------------------------------

@@ -246,7 +246,7 @@ def test_video_that_cannot_be_opened(cap, tmp_path):
     empty = tmp_path / "empty.avi"
     empty.write_bytes(b"")
     track_fails(cap, tmp_path, 4, videos=[str(empty)], message=f"{empty}: video is empty (0 bytes)")
-    track_fails(cap, tmp_path, 4, videos=[str(tmp_path)], message=f"{tmp_path}: is a folder, not a video file")
+    track_fails(cap, tmp_path, 4, videos=[str(tmp_path)], message=f"{tmp_path}: is a folder without images (.png, .jpg, .jpeg, .bmp, .tif, .tiff), not a video")
 
 
 def test_empty_video(cap, tmp_path):

@@ -162,6 +162,47 @@ def test_separate_roundtrip(tmp_path):
     np.testing.assert_array_equal(views[1], views_for(0, 3)[0])
 
 
+def test_folders_of_images_are_read_as_videos(tmp_path):
+    """Calibration photos or exported frames: a folder per camera (PNG exact, natural name order:
+    frame 10 after frame 9) or a folder of quad frames; start, sizes and unreadable files."""
+    rig = make_rig("separate", n=2)
+    folders = [tmp_path / f"cam{k + 1} photos" for k in range(2)]
+    for k, folder in enumerate(folders):
+        folder.mkdir()
+        (folder / "notes.txt").write_text("not an image")
+        for i in range(11):
+            cv2.imwrite(str(folder / f"img{i}.png"), views_for(i, 2)[k])
+    src = open_video(rig, [str(f) for f in folders])
+    assert src.n_frames == 11 and src.lossless and src.fps == rig.fps
+    for i, views in enumerate(src):
+        for v, e in zip(views, views_for(i, 2)):
+            np.testing.assert_array_equal(v, e)
+    views = next(iter(open_video(rig, [str(f) for f in folders], start=10)))
+    np.testing.assert_array_equal(views[1], views_for(10, 2)[1])
+    # quad frames as JPEG: lossy
+    quad = make_rig()
+    qf = tmp_path / "quad"
+    qf.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(qf / f"{i:03d}.jpg"), np.zeros((2 * TILE[1], 2 * TILE[0], 3), np.uint8))
+    src = open_video(quad, str(qf))
+    assert src.n_frames == 3 and not src.lossless and len(next(iter(src))) == 4
+    # errors name the folder or the file
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(VideoError, match=f"^{empty}: is a folder without images"):
+        open_video(rig, [str(empty), str(folders[1])])
+    cv2.imwrite(str(folders[0] / "img11.png"), np.zeros((5, 5, 3), np.uint8))
+    cv2.imwrite(str(folders[1] / "img11.png"), views_for(11, 2)[1])
+    with pytest.raises(VideoError, match=r"img11.png: image size 5x5 differs from the folder's first image \(48x32\)"):
+        list(open_video(rig, [str(f) for f in folders]))
+    (folders[0] / "img11.png").write_bytes(b"garbage")
+    with pytest.raises(VideoError, match=r"img11.png: cannot read as an image \(frame 11 of "):
+        list(open_video(rig, [str(f) for f in folders]))
+    with pytest.raises(VideoError, match="frame size 96x64 does not match camera cam1: expected 48x32"):
+        open_video(rig, [str(qf), str(folders[1])])
+
+
 def test_sink_atomic(tmp_path):
     rig = make_rig()
     path = str(tmp_path / "out.avi")

@@ -55,7 +55,8 @@ def calibrate_cmd(rig_path, videos, target_path, output, as_json, overlay_dir, r
 
     RIG may hold only camera names, sizes and the tile order. VIDEO is one
     quad video (layout quad) or one video per camera in rig order (layout
-    separate). Boards: intrinsics per camera from the views that see the
+    separate); a folder of photos (PNG, JPEG, ...) stands for a video, its
+    images in name order. Boards: intrinsics per camera from the views that see the
     board well, extrinsics in the board's frame, one joint bundle adjustment.
     Objects: the paper's model-based fit of the object's edges in one frame.
     The per-camera table (or --json) goes to stdout.

@@ -168,7 +168,8 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
     """Track the body through the VIDEO(s) of the RIG from an initial pose.
 
     VIDEO is one quad video (layout quad) or one video per camera in rig order
-    (layout separate). One pose line per frame is written as soon as it is
+    (layout separate); a folder of images stands for a video (its images in
+    name order). One pose line per frame is written as soon as it is
     solved, with its status (ok, lost, diverged, degraded), residual, number of
     equations, iterations and timings.
     """
