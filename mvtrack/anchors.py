@@ -158,7 +158,9 @@ def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, out):
 def _chroma_kernel(view, mean, out):
     """Chromaticity distortion per pixel, ``cd`` of :func:`mvtrack.silhouette.colour_distortion`
     bit for bit (float32, its operations in its order; no ``fastmath``): the noise level of a
-    single-frame background is the median of it, and a threshold that moves by one bit moves pixels."""
+    single-frame background is the median of it, and a threshold that moves by one bit moves pixels.
+    (The pixel loop of :func:`_score_kernel`, kept apart: that one is compiled with ``fastmath``, and
+    sharing a helper would change the bits of one or the other.)"""
     H, W = out.shape
     one = np.float32(1.0)
     for v in range(H):
