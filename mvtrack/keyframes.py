@@ -76,6 +76,19 @@ MISMATCH_MIN_HISTORY = 30
 #: same. (Used as the re-fits' reference as well, it measured worse: docs/robustness.md, Session 7.)
 LONG_MEMORY_S = 20.0
 LONG_MISMATCH_DROP = 0.07
+#: A view whose silhouette overlaps the model less than VIEW_LOST_IOU while the other views' median
+#: overlap is at least VIEW_LOST_OTHERS (at least two other views), on every frame of the last
+#: VIEW_LOST_S seconds (at least VIEW_LOST_MIN_FRAMES frames, at most RECENT), has a background model
+#: that no longer explains its scene: its silhouettes are not used from the next frame on (as a view
+#: whose background does not explain the first frame; its flow equations stay). Measured on 6 views of
+#: 640x480 without a clip (a punch in place, MJPG): one view's temporal median held 26 % of the subject
+#: at the first frame, and as the subject moved the median's copy of it became foreground: that view's
+#: overlap fell from 0.82 to 0.30-0.38 while the other five stayed at 0.95-0.98, and 42 of 120 frames
+#: were written degraded for it.
+VIEW_LOST_IOU = 0.6
+VIEW_LOST_OTHERS = 0.85
+VIEW_LOST_S = 0.5
+VIEW_LOST_MIN_FRAMES = 10
 #: A frame is trusted for a template refresh when its IoU is within this of the recent median.
 IOU_TRUST_DROP = 0.03
 #: Ok frames whose IoUs form the reference, and its quantile.
@@ -232,6 +245,7 @@ class KeyFrames:
             self.bad_views = {names.index(n) for n in tracked[-1].get("bg_bad", []) if n in names}
             self.tracker.anchors.bad_views = set(self.bad_views)
             self._drop_holes(self.bad_views)
+            self._drop_lost_views(None)   # a view the last frame's record dropped (the rule reads the records)
 
     # ---- state, from the records ------------------------------------------------------
     def _remember(self, status: str, flags: frozenset, terms: dict) -> None:
@@ -651,6 +665,7 @@ class KeyFrames:
         if MISMATCH_STATUS and res.status == STATUS_OK and self._long_mismatch(mean):
             flags.add(FLAG_MISMATCH)   # a wrong pose that lasts (the recent reference has followed it)
         res.terms["iou"] = mean if np.isfinite(mean) else None
+        res.terms["iou_views"] = [_r4(x) if np.isfinite(x) else None for x in iou]
         res.terms["iou_min"] = worst if np.isfinite(worst) else None
         if outcome is not None:
             res.terms["refit"] = outcome
@@ -666,7 +681,50 @@ class KeyFrames:
         if written == STATUS_OK:
             self.last_ok = pose
         self._remember(written, frozenset(flags), dict(res.terms))
+        self._drop_lost_views(frame)
         return pose, res
+
+    def _lost_views(self) -> set[int]:
+        """Views whose silhouettes have stopped matching (see :data:`VIEW_LOST_IOU`), from the records."""
+        n = min(RECENT, max(VIEW_LOST_MIN_FRAMES, int(round(VIEW_LOST_S * self.fps))))
+        recent = list(self.records)[-n:]
+        if len(recent) < n:
+            return set()
+        lost = None
+        for _, _, terms in recent:
+            views = terms.get("iou_views")
+            if not isinstance(views, list):
+                return set()
+            low = set()
+            for vi, x in enumerate(views):
+                others = [y for k, y in enumerate(views) if k != vi and isinstance(y, (int, float))]
+                if isinstance(x, (int, float)) and x < VIEW_LOST_IOU and len(others) >= 2 \
+                        and float(np.median(others)) >= VIEW_LOST_OTHERS:
+                    low.add(vi)
+            lost = low if lost is None else lost & low
+            if not lost:
+                return set()
+        return lost
+
+    def _drop_lost_views(self, frame: int | None) -> None:
+        """Stop using the silhouettes of the views :meth:`_lost_views` finds (``frame``: for the log)."""
+        if self.bad_views is None:
+            return
+        new = self._lost_views() - self.bad_views
+        if not new:
+            return
+        if frame is not None:
+            last = self.records[-1][2]["iou_views"]
+            others = [y for k, y in enumerate(last) if k not in new and y is not None]
+            log.warning("track: %s: the silhouettes have matched the model far worse than the other views' "
+                        "for %.1f s (IoU %s against %.2f at frame %d): the background model no longer explains "
+                        "that view; its silhouettes are not used from here (a clip of the empty scene, "
+                        "--background, avoids it)", ", ".join(self.tracker.cameras[vi].name for vi in sorted(new)),
+                        VIEW_LOST_S, ", ".join(f"{last[vi]:.2f}" for vi in sorted(new)),
+                        float(np.median(others)) if others else float("nan"), frame)
+        self.bad_views |= new
+        self.tracker.anchors.bad_views = set(self.bad_views)
+        self._drop_holes(new)
 
     def _refit(self, pose: Pose, masks, strong: bool = False, search: bool = False):
         from .errors import TrackingError

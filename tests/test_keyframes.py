@@ -96,3 +96,45 @@ def test_refit_levels_count_from_refit_rows():
     assert refit_level_offset(cams(720)) == 1
     assert refit_level_offset(cams(1080)) == 2
     assert refit_level_offset(cams(1080, 480)) == 1     # the smallest view decides
+
+
+def _views_policy(fps=60.0, n_views=4):
+    tracker = SimpleNamespace(renderer=None, cameras=[SimpleNamespace(name=f"cam{k + 1}") for k in range(n_views)],
+                              anchors=SimpleNamespace(bad_views=set(), filler=None, holes=None))
+    pol = kf.KeyFrames(tracker, fps)
+    pol.bad_views = set()
+    return pol
+
+
+def _view_records(rows):
+    return [(STATUS_OK, [], {"iou": float(np.nanmean([np.nan if v is None else v for v in r])),
+                             "iou_views": list(r)}) for r in rows]
+
+
+def test_a_view_whose_silhouettes_stop_matching_is_no_longer_used(caplog):
+    """One view's overlap far below the others' for VIEW_LOST_S: its silhouettes are dropped, live and
+    when a run resumes from the written records; a recovery in between, the others' low overlap (the
+    pose may be wrong) or too few other views keep it."""
+    n = int(round(kf.VIEW_LOST_S * 60.0))
+    assert n == 30 and kf.VIEW_LOST_MIN_FRAMES <= n <= kf.RECENT
+    bad = (0.97, 0.30, 0.96, 0.95)
+    live = _views_policy()
+    for k, rec in enumerate(_view_records([bad] * n)):
+        assert live.bad_views == set(), k
+        live._remember(*rec[:2], rec[2])
+        live._drop_lost_views(100 + k)
+    assert live.bad_views == {1} and live.tracker.anchors.bad_views == {1}
+    assert "track: cam2: the silhouettes have matched the model far worse than the other views' for 0.5 s " \
+           "(IoU 0.30 against 0.96 at frame 129)" in caplog.text
+    resumed = _views_policy()
+    resumed.restore(_view_records([bad] * n))
+    assert resumed.bad_views == {1}
+    resumed = _views_policy()
+    resumed.restore(_view_records([bad] * (n - 1)))
+    assert resumed.bad_views == set()
+    for rows in ([bad] * 10 + [(0.97, 0.70, 0.96, 0.95)] + [bad] * (n - 11),   # recovered once
+                 [(0.84, 0.30, 0.84, 0.84)] * n,                              # the others low too
+                 [(0.97, 0.30, None, None)] * n):                             # one other view
+        pol = _views_policy()
+        pol.restore(_view_records(rows))
+        assert pol.bad_views == set(), rows[0]
