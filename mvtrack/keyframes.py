@@ -76,15 +76,17 @@ MISMATCH_MIN_HISTORY = 30
 #: same. (Used as the re-fits' reference as well, it measured worse: docs/robustness.md, Session 7.)
 LONG_MEMORY_S = 20.0
 LONG_MISMATCH_DROP = 0.07
-#: A view whose silhouette overlaps the model less than VIEW_LOST_IOU while the other views' median
-#: overlap is at least VIEW_LOST_OTHERS (at least two other views), on every frame of the last
-#: VIEW_LOST_S seconds (at least VIEW_LOST_MIN_FRAMES frames, at most RECENT), has a background model
+#: A view that kept a background model holding part of the subject at the first frame (a partial hole,
+#: see :meth:`KeyFrames.find_holes`) and whose silhouette overlaps the model less than VIEW_LOST_IOU
+#: while the other views' median overlap is at least VIEW_LOST_OTHERS (at least two other views), on
+#: every frame of the last VIEW_LOST_S seconds (at least VIEW_LOST_MIN_FRAMES frames, at most RECENT), has a background model
 #: that no longer explains its scene: its silhouettes are not used from the next frame on (as a view
 #: whose background does not explain the first frame; its flow equations stay). Measured on 6 views of
 #: 640x480 without a clip (a punch in place, MJPG): one view's temporal median held 26 % of the subject
 #: at the first frame, and as the subject moved the median's copy of it became foreground: that view's
 #: overlap fell from 0.82 to 0.30-0.38 while the other five stayed at 0.95-0.98, and 42 of 120 frames
-#: were written degraded for it.
+#: were written degraded for it. (Other views are not dropped: what lowers their overlap for a while, a
+#: person passing in front of one camera, passes.)
 VIEW_LOST_IOU = 0.6
 VIEW_LOST_OTHERS = 0.85
 VIEW_LOST_S = 0.5
@@ -228,6 +230,9 @@ class KeyFrames:
         #: per view (H, W) bool background holes, or None (see :meth:`find_holes`)
         self.holes: list | None = None
         self._dropped: set = set()   # views whose holes were dropped (their silhouettes are not used)
+        #: views that kept their background model with a partial hole: the model held part of the subject
+        #: at the first frame (:meth:`find_holes`); only these can lose their silhouettes (:meth:`_lost_views`)
+        self.partial_views: set = set()
         #: run frames of a resumed run's output before its first frame (:meth:`replay_background`)
         self.index_offset = 0
         self.refits = 0
@@ -387,6 +392,7 @@ class KeyFrames:
             if np.count_nonzero(model & d.mask) >= FIRST_FRAME_MAX_COVERAGE * n_model:
                 holes.append(_partial_hole(model, d.mask, n_model, scale))
                 if holes[-1] is not None:
+                    self.partial_views.add(vi)
                     log.info("track: %s: the background model holds %.0f%% of the subject at the first frame; "
                              "ignored there", tr.cameras[vi].name,
                              100.0 * np.count_nonzero(holes[-1] & model) / n_model)
@@ -697,6 +703,8 @@ class KeyFrames:
                 return set()
             low = set()
             for vi, x in enumerate(views):
+                if vi not in self.partial_views:
+                    continue
                 others = [y for k, y in enumerate(views) if k != vi and isinstance(y, (int, float))]
                 if isinstance(x, (int, float)) and x < VIEW_LOST_IOU and len(others) >= 2 \
                         and float(np.median(others)) >= VIEW_LOST_OTHERS:

@@ -103,6 +103,7 @@ def _views_policy(fps=60.0, n_views=4):
                               anchors=SimpleNamespace(bad_views=set(), filler=None, holes=None))
     pol = kf.KeyFrames(tracker, fps)
     pol.bad_views = set()
+    pol.partial_views = set(range(n_views))   # every view's median held part of the subject
     return pol
 
 
@@ -138,3 +139,8 @@ def test_a_view_whose_silhouettes_stop_matching_is_no_longer_used(caplog):
         pol = _views_policy()
         pol.restore(_view_records(rows))
         assert pol.bad_views == set(), rows[0]
+    # a view whose background held none of the subject (an occluder passing, say) is never dropped
+    pol = _views_policy()
+    pol.partial_views = {0, 2, 3}
+    pol.restore(_view_records([bad] * n))
+    assert pol.bad_views == set()
