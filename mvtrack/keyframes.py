@@ -79,9 +79,10 @@ LONG_MISMATCH_DROP = 0.07
 #: A view that kept a background model holding part of the subject at the first frame (a partial hole,
 #: see :meth:`KeyFrames.find_holes`) and whose silhouette overlaps the model less than VIEW_LOST_IOU
 #: while the other views' median overlap is at least VIEW_LOST_OTHERS (at least two other views), on
-#: every frame of the last VIEW_LOST_S seconds (at least VIEW_LOST_MIN_FRAMES frames, at most RECENT), has a background model
-#: that no longer explains its scene: its silhouettes are not used from the next frame on (as a view
-#: whose background does not explain the first frame; its flow equations stay). Measured on 6 views of
+#: every frame of the last VIEW_LOST_S seconds (at least VIEW_LOST_MIN_FRAMES frames, at most RECENT),
+#: has a background model that no longer explains its scene: its silhouettes are not used from the next
+#: frame on (as a view whose background does not explain the first frame; its flow equations stay).
+#: Measured on 6 views of
 #: 640x480 without a clip (a punch in place, MJPG): one view's temporal median held 26 % of the subject
 #: at the first frame, and as the subject moved the median's copy of it became foreground: that view's
 #: overlap fell from 0.82 to 0.30-0.38 while the other five stayed at 0.95-0.98, and 42 of 120 frames

@@ -379,8 +379,8 @@ class Tracker:
         self.renderer = renderer
         self.images = [[ViewImages(c, self.levels) for c in self.cameras] for _ in range(2)]
         self._level_cameras = [im.cameras for im in self.images[0]]
-        #: pyramid buffers the solve is done with, for the reader to fill again (fresh arrays every frame
-        #: cost page faults: measured 10-20 % more CPU time on the bench walk)
+        #: pyramid buffers the solve is done with, for the reader to fill again (rather than fresh arrays
+        #: every frame, each a round of page faults and zeroing)
         self._spare: deque = deque()
         self._cur = 0
         self.bufs = [[eq.PointBuffer(c.size, 2**lev, len(body.parts)) for lev in range(self.levels)]
@@ -425,8 +425,9 @@ class Tracker:
         return [und(to_grey(view)) for view, und in zip(views, self.undistort)]
 
     def prepare_frame(self, views, index: int | None = None):
-        """A frame's views -> (per view :class:`ViewImages`, the absolute terms' data) (thread-safe;
-        no tracker state: the pyramids are new buffers, built in the reader thread beside the solve).
+        """A frame's views -> (per view :class:`ViewImages`, the absolute terms' data) (thread-safe:
+        the pyramids are built in the reader thread beside the solve, into buffers the solve has handed
+        back or new ones; no other tracker state).
         ``index``: the run frame (0: the first; see :meth:`mvtrack.anchors.Anchors.prepare`)."""
         if self.anchors is None or not self.anchors.needs_colour:
             return self._pyramids(self.prepare(views)), None
