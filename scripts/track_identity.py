@@ -97,8 +97,9 @@ def _walk(a, b, path, tol, diffs):
     return 0.0
 
 
-def compare(path_a: str, path_b: str, tol: float) -> tuple[int, float, list]:
-    """(frames, largest float difference, differences) of two pose files, timings left out."""
+def compare(path_a: str, path_b: str, tol: float, ignore_terms=()) -> tuple[int, float, list]:
+    """(frames, largest float difference, differences) of two pose files, timings left out (and the
+    ``terms`` keys ``ignore_terms``: what only one side's code writes)."""
     la = [json.loads(s) for s in open(path_a)]
     lb = [json.loads(s) for s in open(path_b)]
     diffs: list = []
@@ -108,6 +109,10 @@ def compare(path_a: str, path_b: str, tol: float) -> tuple[int, float, list]:
     for a, b in zip(la, lb):
         a.pop("timings", None)
         b.pop("timings", None)
+        for key in ignore_terms:
+            for line in (a, b):
+                if isinstance(line.get("terms"), dict):
+                    line["terms"].pop(key, None)
         worst = max(worst, _walk(a, b, f"frame {a.get('frame')}", tol, diffs))
     return len(la), worst, diffs
 
@@ -119,6 +124,8 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default="/tmp/mvtrack-identity", help="recordings and outputs")
     ap.add_argument("--tol", type=float, default=1e-9, help="largest allowed float difference")
     ap.add_argument("--only", nargs="*", help="case names (pitch, bench, bench-1it)")
+    ap.add_argument("--ignore-terms", nargs="*", default=[],
+                    help="terms keys left out of the comparison (one the new code adds, e.g. iou_views)")
     args = ap.parse_args(argv)
     base, new = os.path.abspath(args.base), os.path.abspath(args.new)
     make_data(args.data, new)
@@ -130,7 +137,7 @@ def main(argv=None) -> int:
         out_b = os.path.join(args.data, f"{name}.new.jsonl")
         ta = run(base, cargs, out_a)
         tb = run(new, cargs, out_b)
-        n, worst, diffs = compare(out_a, out_b, args.tol)
+        n, worst, diffs = compare(out_a, out_b, args.tol, args.ignore_terms)
         same = not diffs
         ok &= same
         print(f"{name}: {n} frames, base {ta:.1f} s, new {tb:.1f} s, largest float difference {worst:.2e}: "
