@@ -33,6 +33,8 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from .errors import InputError
+
 log = logging.getLogger(__name__)
 
 #: Default folder of the generated recordings (outside the repository).
@@ -62,8 +64,57 @@ class Scenario:
     def sim_options(self):
         from .simulate import SimOptions
 
+        codec = "ffv1" if self.codec in TRANSCODED else self.codec   # transcoded after (ensure_recording)
         return SimOptions(motion=self.motion, n_frames=self.frames, fps=self.fps, seed=self.seed, blur=self.blur,
-                          noise=self.noise, calibration="none", codec=self.codec)
+                          noise=self.noise, calibration="none", codec=codec)
+
+
+#: Codecs OpenCV's wheels cannot write: the recording is simulated lossless and transcoded with an
+#: external ffmpeg (``$MVTRACK_FFMPEG``, else the ``imageio-ffmpeg`` package's binary, else ``ffmpeg`` on
+#: the PATH) into ``video.mp4`` / ``background.mp4``: {codec: ffmpeg's output options}. ``h264``: x264 at
+#: a good quality with B-frames, as cameras and phones record (docs/robustness.md, Session 9).
+TRANSCODED = {"h264": ("-c:v", "libx264", "-preset", "medium", "-crf", "20", "-pix_fmt", "yuv420p",
+                       "-bf", "3", "-g", "60")}
+ENV_FFMPEG = "MVTRACK_FFMPEG"
+
+
+def _ffmpeg() -> str:
+    import shutil
+
+    exe = os.environ.get(ENV_FFMPEG, "").strip()
+    if not exe:
+        try:
+            import imageio_ffmpeg
+
+            exe = imageio_ffmpeg.get_ffmpeg_exe()
+        except (ImportError, RuntimeError):
+            exe = shutil.which("ffmpeg") or ""
+    if not exe:
+        raise InputError(f"an H.264 recording needs an ffmpeg with libx264: set {ENV_FFMPEG}=/path/to/ffmpeg "
+                         "(pip install imageio-ffmpeg brings one)")
+    return exe
+
+
+def _transcode(folder: str, codec: str) -> None:
+    """video.avi and background.avi of ``folder`` -> video.mp4 and background.mp4 in ``codec``."""
+    import subprocess
+
+    exe = _ffmpeg()
+    for stem in ("video", "background"):
+        src, dst = os.path.join(folder, f"{stem}.avi"), os.path.join(folder, f"{stem}.mp4")
+        tmp = dst + ".tmp.mp4"
+        r = subprocess.run([exe, "-hide_banner", "-loglevel", "error", "-y", "-i", src, *TRANSCODED[codec], tmp],
+                           capture_output=True, text=True)
+        if r.returncode != 0:
+            raise InputError(f"{exe}: transcoding {src} to {codec} failed: {r.stderr.strip()[-300:]}")
+        os.replace(tmp, dst)
+        os.remove(src)
+
+
+def recording_video(folder: str, stem: str = "video") -> str:
+    """The recording's ``video`` or ``background`` file (``.mp4`` when transcoded, else ``.avi``)."""
+    mp4 = os.path.join(folder, f"{stem}.mp4")
+    return mp4 if os.path.exists(mp4) else os.path.join(folder, f"{stem}.avi")
 
 
 #: The motions of the issue's recordings: the fast ones (kicks, punches, spins at 60-120
@@ -127,11 +178,16 @@ def ensure_recording(sc: Scenario, root: str = DEFAULT_DATA) -> str:
     key = _settings_key(sc)
     if os.path.exists(stamp):
         with open(stamp) as f:
-            if json.load(f) == key and os.path.exists(os.path.join(out, "background.avi")):
+            if json.load(f) == key and os.path.exists(recording_video(out, "background")):
                 return out
     t0 = time.perf_counter()
+    for stem in ("video", "background"):   # a transcoded recording made before
+        if os.path.exists(os.path.join(out, f"{stem}.mp4")):
+            os.remove(os.path.join(out, f"{stem}.mp4"))
     simulate(out, sc.sim_options())
     write_background_clip(out, sc.sim_options())
+    if sc.codec in TRANSCODED:
+        _transcode(out, sc.codec)
     with open(stamp, "w") as f:
         json.dump(key, f)
     log.info("simulated %s in %.0f s", sc.name, time.perf_counter() - t0)
@@ -193,7 +249,7 @@ def load_recording(folder: str, max_frames: int | None = None) -> Recording:
 
     rig = load_rig(os.path.join(folder, "rig.yaml"))
     body = load_body(os.path.join(folder, "body.yaml"))
-    with open_video(rig, [os.path.join(folder, "video.avi")], max_frames=max_frames) as src:
+    with open_video(rig, [recording_video(folder)], max_frames=max_frames) as src:
         lossless = src.lossless
         frames = list(src)
     truth = list(PoseReader(os.path.join(folder, "truth.jsonl")))[: len(frames)]
@@ -207,9 +263,9 @@ def backgrounds(rec: Recording, kind: str = "clip"):
 
     if kind not in rec.backgrounds:
         if kind == "clip":
-            path = os.path.join(rec.folder, "background.avi")
+            path = recording_video(rec.folder, "background")
         elif kind == "median":
-            path = os.path.join(rec.folder, "video.avi")
+            path = recording_video(rec.folder)
         else:
             raise ValueError(f"background: clip or median, got {kind!r}")
         rec.backgrounds[kind] = backgrounds_from_video(rec.rig, [path])
@@ -412,7 +468,7 @@ def main(argv=None) -> int:
     ap.add_argument("--long-frames", type=int, default=LONG.frames, help="frames of the long sequence")
     ap.add_argument("--frames", type=int, default=None, help="track at most this many frames of each")
     ap.add_argument("--codec", default=None, help="simulate the recordings with this codec instead (mjpg, mp4v, "
-                    "...: lossy video; named <scenario>_<codec>)")
+                    "...: lossy video; h264 through an external ffmpeg, see TRANSCODED; named <scenario>_<codec>)")
     ap.add_argument("--json", default=None, help="also write the summaries as JSON here")
     ap.add_argument("--curves", default=None, help="also write the per-frame errors (.npz) here")
     ap.add_argument("--replot", default=None, help="only re-plot the curves of earlier --curves files (comma-"

@@ -191,3 +191,31 @@ def test_a_camera_exposure_change_keeps_the_track(rec, monkeypatch):
     monkeypatch.setattr(S, "global_gain", lambda *a, **k: None)
     off = H.run(bright, ON, "no gain")
     assert sum(s != "ok" for s in off.status) > 10 or np.mean(off.joint_mean_mm) > 3 * np.mean(e_clean)
+
+
+def test_h264_recordings_need_an_ffmpeg_and_say_so(tmp_path, monkeypatch):
+    """OpenCV's wheels write no H.264: the harness transcodes with an external ffmpeg; without one the
+    error says how to get one. The transcoded files are what the recording reads."""
+    import builtins
+    import shutil
+
+    real_import = builtins.__import__
+
+    def no_imageio(name, *a, **k):
+        if name == "imageio_ffmpeg":
+            raise ImportError(name)
+        return real_import(name, *a, **k)
+
+    monkeypatch.setenv(H.ENV_FFMPEG, "")
+    monkeypatch.setattr(builtins, "__import__", no_imageio)
+    monkeypatch.setattr(shutil, "which", lambda _: None)
+    with pytest.raises(H.InputError, match="an H.264 recording needs an ffmpeg with libx264: set MVTRACK_FFMPEG="):
+        H._ffmpeg()
+    monkeypatch.setenv(H.ENV_FFMPEG, "/opt/my/ffmpeg")
+    assert H._ffmpeg() == "/opt/my/ffmpeg"
+    sc = H.select_scenarios("kick60", codec="h264")[0]
+    assert sc.name == "kick60_h264" and sc.sim_options().codec == "ffv1"   # simulated lossless, then transcoded
+    (tmp_path / "video.avi").write_bytes(b"")
+    assert H.recording_video(str(tmp_path)) == str(tmp_path / "video.avi")
+    (tmp_path / "video.mp4").write_bytes(b"")
+    assert H.recording_video(str(tmp_path)) == str(tmp_path / "video.mp4")
