@@ -236,6 +236,14 @@ def keyframe_costs(path: str) -> tuple[float, float, int]:
     return kf / max(n, 1), rf / max(n, 1), refits
 
 
+def _accuracy_and_costs(body, path: str, truth) -> tuple[dict, tuple[float, float, int]]:
+    """(``evaluate`` summary against ``truth``, :func:`keyframe_costs`) of a pose file."""
+    from ..evaluate import evaluate
+    from ..posefile import PoseReader
+
+    return evaluate(body, list(PoseReader(path)), truth).summary(), keyframe_costs(path)
+
+
 def write_process_inputs(tmp: str, codecs=("ffv1", "mjpg"), body=None, Ts=None, views4=None) -> dict:
     """The process rows' inputs in ``tmp``: rig.yaml, init.jsonl, video_<codec>.avi (the 4-view walk
     of :data:`FRAMES_PROCESS` frames as a 640x480 quad). Returns {codec: video path}."""
@@ -291,9 +299,9 @@ LARGE_FRAMES = 60
 
 
 def _large_views_table(report) -> None:
-    from ..evaluate import evaluate
     from ..body import load_body
     from ..posefile import PoseReader
+    from ..rig import load_rig
 
     baseline = os.environ.get(ENV_BASELINE) or None
     trees = [("this tree", None)] + ([(f"baseline {_describe(baseline)}", baseline)] if baseline else [])
@@ -305,8 +313,6 @@ def _large_views_table(report) -> None:
                         "--layout", "separate", "--codec", "mjpg", "--calibration", "none"], check=True,
                        timeout=PROCESS_TIMEOUT_S, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                        env=dict(os.environ, MVTRACK_PROGRESS="0"))
-        from ..rig import load_rig
-
         rig = load_rig(os.path.join(rec, "rig.yaml"))
         videos = [os.path.join(rec, f"video_{c.name}.avi") for c in rig.cameras]
         body = load_body(os.path.join(rec, "body.yaml"))
@@ -317,8 +323,7 @@ def _large_views_table(report) -> None:
         for name, tree in trees:   # one run each (a minute apiece); the trees one after the other
             out = os.path.join(tmp, f"poses_{tree is None}.jsonl")
             wall, cpu, err = _run_process(base + ["-o", out], tree=tree)
-            s = evaluate(body, list(PoseReader(out)), truth).summary()
-            kf, rf, nref = keyframe_costs(out)
+            s, (kf, rf, nref) = _accuracy_and_costs(body, out, truth)
             rows.append([name, LARGE_FRAMES, wall, LARGE_FRAMES / wall, LARGE_FRAMES / cpu,
                          startup_split(err).get("total", ""), kf, rf, nref, s["joint_mean_mm"],
                          s["marker_mean_mm"]])
@@ -331,7 +336,6 @@ def _large_views_table(report) -> None:
 
 
 def _inprocess_tables(report, body, cams4, Ts, rend4, views4) -> None:
-    from ..posefile import PoseFrame
     from ..render import Renderer
     from ..tracker import TrackOptions
 
@@ -368,8 +372,7 @@ def _inprocess_tables(report, body, cams4, Ts, rend4, views4) -> None:
 
 def _process_tables(report, body, Ts, views4) -> None:
     from ..body import default_body_path
-    from ..evaluate import evaluate
-    from ..posefile import PoseFrame, PoseReader
+    from ..posefile import PoseFrame
 
     truth = [PoseFrame.from_T(i, 0.0, "ok", body, T) for i, T in enumerate(Ts)]
     # --- whole process on a quad video ----------------------------------------------------
@@ -411,8 +414,7 @@ def _process_tables(report, body, Ts, views4) -> None:
                         res[name].append((wall, cpu, out))
                 for name, _ in trees:
                     wall, cpu, out = min(res[name])
-                    s = evaluate(body, list(PoseReader(out)), truth).summary()
-                    kf, rf, nref = keyframe_costs(out)
+                    s, (kf, rf, nref) = _accuracy_and_costs(body, out, truth)
                     rows.append([codec, label, name, FRAMES_PROCESS, wall, FRAMES_PROCESS / wall,
                                  FRAMES_PROCESS / cpu, startup[name], kf, rf, nref, s["joint_mean_mm"],
                                  s["marker_mean_mm"]])
