@@ -49,7 +49,13 @@ IOU_DROP = 0.03
 IOU_VIEW_DROP = 0.06
 #: ... or this many frames after the last re-fit (0 = never by the clock).
 REFIT_EVERY = 0
-#: A re-fit of a frame that is ok replaces the tracked pose when it raises the mean IoU by this.
+#: A re-fit of a frame that is ok replaces the tracked pose only when it raises the mean IoU by this;
+#: otherwise the tracked pose is kept (outcome ``kept``: a failure for the back-off, no limb search
+#: after it). On lossy video the true pose's overlap itself wanders by 0.03-0.05 (H.264: 0.92 at rest,
+#: 0.87 in the punch, alternating between frame types), every such frame looks degraded, and accepting
+#: every re-fit that merely reaches the recovery bound replaced the flow's pose by the silhouettes'
+#: noise each 4 frames (a fit started at the truth lands 7.7 mm off on those masks, 3.8 on FFV1):
+#: measured in docs/robustness.md, Session 10.
 IOU_GAIN = 0.005
 #: ... or below this, whatever the recent frames did (and such a frame is never ok).
 IOU_FLOOR = 0.45
@@ -316,7 +322,7 @@ class KeyFrames:
             out = t.get("refit")
             if out is None or ("refit_failed" in fl) != lost:
                 continue
-            if out != "failed":
+            if out not in ("failed", "kept"):
                 break
             n += 1
         return n
@@ -328,7 +334,8 @@ class KeyFrames:
         return None
 
     def since_fail(self, lost: bool) -> int:
-        return self._since(lambda r: r[2].get("refit") == "failed" and ("refit_failed" in r[1]) == lost) + 1
+        return self._since(lambda r: r[2].get("refit") in ("failed", "kept")
+                           and ("refit_failed" in r[1]) == lost) + 1
 
     @property
     def since_register(self) -> int:
@@ -640,14 +647,17 @@ class KeyFrames:
             local = not_ok or restores or self._largest_move(pose, new_pose) <= \
                 REFIT_MAX_MOVE + REFIT_MOVE_PER_IOU * max(0.0, mean2 - mean)
             good = mean2 >= accept and not jump and local
+            # ... and an ok frame's re-fit must gain: the silhouettes' noise is no correction
+            kept = good and not not_ok and mean2 < mean + IOU_GAIN
+            good = good and not kept
             # a better fit is kept even when it does not recover the frame: the next re-fit starts closer
-            better = not jump and local and mean2 > mean + IOU_GAIN
+            better = not kept and not jump and local and mean2 > mean + IOU_GAIN
             if good or better:
                 pose, iou, mean = new_pose, iou2, mean2
                 worst = _r4(np.nanmin(iou)) if np.isfinite(iou).any() else float("nan")
                 flags.add("refit")
                 self.refits += 1
-            outcome = "accepted" if good else ("improved" if better else "failed")
+            outcome = "accepted" if good else ("improved" if better else ("kept" if kept else "failed"))
             if log.isEnabledFor(logging.DEBUG):
                 log.debug("frame %d: re-fit %s: IoU %.4f -> %.4f (reference %.4f, accept %.4f)%s%s, largest move "
                           "%.3f m", frame, outcome, mean_before, mean2, ref, accept, ", jump" if jump else "",

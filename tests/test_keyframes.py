@@ -144,3 +144,61 @@ def test_a_view_whose_silhouettes_stop_matching_is_no_longer_used(caplog):
     pol.partial_views = {0, 2, 3}
     pol.restore(_view_records([bad] * n))
     assert pol.bad_views == set()
+
+
+def _decision_policy(monkeypatch, iou_before: float, iou_refit: float, history: float = 0.92):
+    """A policy of 4 views whose recent ok frames reached ``history``; the frame to check measures
+    ``iou_before`` and its re-fit ``iou_refit`` (the fit itself replaced by a pose marker)."""
+    from mvtrack.kinematics import Pose
+
+    requests = []
+    anchors = SimpleNamespace(bad_views=set(), filler=None, holes=None, template_on=False,
+                              next_frame=[SimpleNamespace(mask=np.ones((4, 4), bool)) for _ in range(4)],
+                              request_templates=lambda: requests.append(1))
+    tracker = SimpleNamespace(renderer=None, skip=set(), anchors=anchors,
+                              cameras=[SimpleNamespace(name=f"cam{k + 1}") for k in range(4)])
+    pol = kf.KeyFrames(tracker, 60.0)
+    pol.bad_views = set()
+    pol.restore(_records(np.full(kf.IOU_HISTORY, history)))
+    tracked = Pose(np.tile(np.eye(3), (12, 1, 1)), np.zeros(3))
+    refitted = Pose(np.tile(np.eye(3), (12, 1, 1)), np.array([0.01, 0.0, 0.0]))
+    monkeypatch.setattr(pol, "ious", lambda pose, masks: np.full(4, iou_refit if pose is refitted else iou_before))
+    monkeypatch.setattr(pol, "_refit", lambda pose, masks, strong=False, search=False: (refitted, np.full(4, iou_refit)))
+    monkeypatch.setattr(pol, "_largest_move", lambda a, b: 0.01)
+    monkeypatch.setattr(pol, "_trunk_turn", lambda a, b: 0.0)
+    return pol, tracked, refitted
+
+
+def _frame_result(status=STATUS_OK):
+    from mvtrack.tracker import FrameResult
+
+    return FrameResult(status, 1.0, 1.0, 1000, 3, 10.0, [], {}, {})
+
+
+@pytest.mark.parametrize("gain, outcome", [(0.002, "kept"), (kf.IOU_GAIN, "accepted"), (0.03, "accepted")])
+def test_an_ok_frame_keeps_its_pose_unless_the_refit_gains(monkeypatch, gain, outcome):
+    """A degraded ok frame's re-fit replaces the tracked pose only when it raises the overlap by
+    IOU_GAIN (the silhouettes' noise is no correction); a kept re-fit counts for the back-off."""
+    before = 0.92 - kf.IOU_DROP - 0.01          # degraded, above the recovery bound
+    pol, tracked, refitted = _decision_policy(monkeypatch, before, before + gain)
+    pose, res = pol.check(100, tracked, tracked, _frame_result(), lost=False)
+    assert res.terms["refit"] == outcome
+    assert pose is (tracked if outcome == "kept" else refitted)
+    assert res.status == STATUS_OK
+    assert ("refit" in res.flags) == (outcome == "accepted")
+    assert ("silhouette_degraded" in res.flags) == (outcome == "kept")
+    if outcome == "kept":
+        assert pol.fails(False) == 1 and pol.since_fail(False) == 1
+
+
+def test_a_lost_frame_is_recovered_by_a_refit_that_reaches_the_recovery_bound(monkeypatch):
+    """The gain is asked of ok frames only: a lost frame's re-fit that reaches the bound recovers it,
+    and a lost frame whose overlap is already there is recovered as it is, without a re-fit."""
+    bound = 0.92 - kf.IOU_ACCEPT_DROP
+    pol, tracked, refitted = _decision_policy(monkeypatch, bound - 0.05, bound + 0.001)
+    pose, res = pol.check(100, tracked, tracked, _frame_result(STATUS_LOST), lost=True)
+    assert pose is refitted and res.terms["refit"] == "accepted" and res.status == STATUS_OK
+    assert "recovered" in res.flags
+    pol, tracked, refitted = _decision_policy(monkeypatch, bound + 0.001, bound + 0.002)
+    pose, res = pol.check(100, tracked, tracked, _frame_result(STATUS_LOST), lost=True)
+    assert res.status == STATUS_OK and "recovered" in res.flags

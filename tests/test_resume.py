@@ -339,19 +339,25 @@ def test_the_resumed_loss_state_goes_back_through_ill_conditioned_frames(tmp_pat
     assert not load_state(path, body, 0).lost
 
 
-@pytest.mark.parametrize("cut", [30, 45])
-def test_track_template_resumes_exactly(cap, tmp_path, cut):
+@pytest.mark.parametrize("case", ["inside", "last"])
+def test_track_template_resumes_exactly(cap, tmp_path, case):
     """``--template`` cut short and resumed gives the lines of an uninterrupted run: the resumed run
     registers the templates again from the frame the interrupted one had them from (the last frame
-    that asked for them: a recovery, an accepted re-fit, a refresh), at its written pose."""
+    that asked for them: a recovery, an accepted re-fit, a refresh), at its written pose. The cuts
+    come from the whole run: just after a refresh (the last kept frame asked for them itself), and
+    two frames later (templates from a frame inside the kept part)."""
     whole, out = tmp_path / "whole.jsonl", tmp_path / "part.jsonl"
     assert runner_ok(track_args(cap, whole, "--template"))
     rows = lines_of(whole)
+    refresh = [k for k, r in enumerate(rows[:-3]) if k >= 10 and r["terms"].get("template_refresh")]
+    assert refresh, "the run has no template refresh to cut at"
+    k = refresh[0]
+    cut = k + 1 if case == "last" else k + 3
     assert runner_ok(track_args(cap, out, "--template", "--frames", str(cut)))
     state = load_state(out, _body(), 0)
-    if cut == 30:   # the case that needs the registration again: templates from a frame inside the kept part
+    if case == "inside":   # the case that needs the registration again: templates from a frame inside the kept part
         assert state.template_frame is not None and 0 < state.template_frame < cut - 1, state.template_frame
-    else:           # the last kept frame asked for them itself: the resumed run registers them from it
+    else:                  # the last kept frame asked for them itself: the resumed run registers them from it
         assert state.template_frame is None and rows[cut - 1]["terms"].get("template_refresh")
     assert runner_ok(track_args(cap, out, "--template", "--resume"))
     assert lines_of(out) == rows
