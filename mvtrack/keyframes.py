@@ -156,6 +156,8 @@ REFIT_MIN_GAP = 4
 #: After this many failed re-fits in a row, re-fits are tried only every REFIT_BACKOFF frames.
 REFIT_MAX_FAILS = 3
 REFIT_BACKOFF = 15
+#: Re-fit outcomes that count as failures for that back-off.
+NO_PROGRESS = ("failed", "kept")
 #: First-frame backgrounds: a view whose background model says 'background' on much of the subject at the
 #: run's first frame (less than FIRST_FRAME_MAX_COVERAGE of the model's pixels at the given pose are
 #: foreground: a temporal median of a subject that stayed in place holds the subject) takes the first
@@ -322,7 +324,7 @@ class KeyFrames:
             out = t.get("refit")
             if out is None or ("refit_failed" in fl) != lost:
                 continue
-            if out not in ("failed", "kept"):
+            if out not in NO_PROGRESS:
                 break
             n += 1
         return n
@@ -334,8 +336,7 @@ class KeyFrames:
         return None
 
     def since_fail(self, lost: bool) -> int:
-        return self._since(lambda r: r[2].get("refit") in ("failed", "kept")
-                           and ("refit_failed" in r[1]) == lost) + 1
+        return self._since(lambda r: r[2].get("refit") in NO_PROGRESS and ("refit_failed" in r[1]) == lost) + 1
 
     @property
     def since_register(self) -> int:
@@ -651,7 +652,7 @@ class KeyFrames:
             kept = good and not not_ok and mean2 < mean + IOU_GAIN
             good = good and not kept
             # a better fit is kept even when it does not recover the frame: the next re-fit starts closer
-            better = not kept and not jump and local and mean2 > mean + IOU_GAIN
+            better = not jump and local and mean2 > mean + IOU_GAIN
             if good or better:
                 pose, iou, mean = new_pose, iou2, mean2
                 worst = _r4(np.nanmin(iou)) if np.isfinite(iou).any() else float("nan")
