@@ -65,6 +65,13 @@ MIN_VIEWS = 4
 SB_TRIAL = 60
 #: Fewest ChArUco corners in a view for it to count (partial views allowed).
 MIN_CHARUCO_CORNERS = 8
+#: ChArUco views narrower than this (px) are searched upscaled as well, by the integer factor that makes
+#: them at least this wide, and the search that finds more board corners counts: ArUco's marker
+#: candidates need a few pixels per marker cell. Measured on the simulator's 150 mm board in 320x240
+#: views of a 4 m ring, 40 frames of 4 views: views with the board found (8 corners or more, each next
+#: to found markers) 0 at the views' size, 20 at 2x, 31 at 3x, 35 at 4x. The corners are refined in
+#: the view itself either way.
+CHARUCO_UPSCALE_WIDTH = 1280
 #: A view whose sharpness is below this fraction of its camera's median is blurred.
 BLUR_REL = 0.55
 #: Mean corner motion (px) below which a view repeats an accepted view of that camera.
@@ -413,7 +420,7 @@ def detect_board(image: np.ndarray, target: ChessboardTarget | CharucoTarget,
         return Detection(camera, frame, target.ids(), uv, view_sharpness(grey, uv), ambiguous)
     if detector is None:
         detector = make_charuco_detector(target)
-    ch_corners, ch_ids, m_corners, m_ids = detector.detectBoard(grey)
+    ch_corners, ch_ids, m_corners, m_ids = detect_charuco(detector, grey)
     if m_ids is not None and diagnostics is not None:
         diagnostics.marker_ids_seen.update(int(i) for i in np.ravel(m_ids))
     if ch_ids is None or len(ch_ids) < MIN_CHARUCO_CORNERS:
@@ -486,6 +493,31 @@ def paint_out_markers(grey: np.ndarray, marker_corners, target: CharucoTarget) -
         cv2.fillConvexPoly(img, np.round(poly * 16).astype(np.int32), int(round(white)),
                            lineType=cv2.LINE_AA, shift=4)
     return img
+
+
+def detect_charuco(detector, grey: np.ndarray):
+    """``detector.detectBoard`` of ``grey`` (H, W) uint8, and of it upscaled (see
+    :data:`CHARUCO_UPSCALE_WIDTH`); the result with more ChArUco corners, its corners (charuco
+    (n, 1, 2), markers (1, 4, 2) each) in ``grey``'s pixels."""
+    import cv2
+
+    best = detector.detectBoard(grey)
+    s = -(-CHARUCO_UPSCALE_WIDTH // grey.shape[1])
+    if s < 2:
+        return best
+    big = cv2.resize(grey, None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
+    ch_c, ch_i, m_c, m_i = detector.detectBoard(big)
+
+    def count(ids):
+        return 0 if ids is None else len(ids)
+
+    if count(ch_i) <= count(best[1]):
+        return best
+
+    def back(uv):   # cv2.resize puts pixel centres at (x + 0.5) * s - 0.5
+        return ((np.asarray(uv, np.float32) + 0.5) / s - 0.5).astype(np.float32)
+
+    return (back(ch_c), ch_i, None if m_c is None else tuple(back(c) for c in m_c), m_i)
 
 
 def make_charuco_detector(target: CharucoTarget):

@@ -77,9 +77,13 @@ SHUTTER = 0.5
 #: no texture produces exactly, so the foreground can be told from it.
 PLAIN_BACKGROUND = (0.0, 1.0, 0.0)
 #: Calibration boards: a chessboard (inner corners, square m) and a ChArUco
-#: board (squares, square, marker m, dictionary), sized for 320x240 views at 4 m.
+#: board (squares, square, marker m, dictionary), sized for 320x240 views at 4 m
+#: (measured, a 40-frame recording of the default ring, calibrate --floor: with 150 mm
+#: squares the board on the floor in frame 0 was found by no camera, and cam1 in 6
+#: frames, none shared; with 250 mm squares every camera in 18-20 frames, camera centres
+#: within 4 mm and rotations within 0.11 degrees of the truth).
 CHESSBOARD = ((9, 6), 0.12)
-CHARUCO = ((7, 5), 0.15, 0.105, "DICT_4X4_50")
+CHARUCO = ((7, 5), 0.25, 0.19, "DICT_4X4_50")
 CALIBRATIONS = ("chessboard", "charuco", "none")
 DEFAULT_CALIB_FRAMES = 40
 #: Frames of the empty room (a background clip for background subtraction).

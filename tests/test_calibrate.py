@@ -224,6 +224,33 @@ def test_rendered_corners_are_where_the_cameras_project_them(target):
     assert np.abs(e.mean(axis=0)).max() < 0.01, "no bias"
 
 
+def test_small_charuco_views_are_searched_upscaled(monkeypatch):
+    """320x240 views of the 150 mm ChArUco board: its markers are a few pixels wide; the upscaled
+    search finds boards the search at the views' size misses, its corners where the cameras
+    project them (in the views' own pixels, unbiased)."""
+    rig = ring(size=(320, 240), f=260.0)
+    rng = np.random.default_rng(8)
+    poses = calibsim.board_poses(rig, CHARUCO, 16, rng)
+    views = [(k, i, cam, calibsim.render_board(cam, CHARUCO, T, rng=rng)) for k, T in enumerate(poses)
+             for i, cam in enumerate(rig.cameras) if calibsim.board_sees_whole(cam, CHARUCO, T)]
+
+    def detections():
+        return [(k, cam, cal.detect_board(img, CHARUCO, i, k)) for k, i, cam, img in views]
+
+    found = [(k, cam, d) for k, cam, d in detections() if d is not None]
+    errs = []
+    for k, cam, det in found:
+        Tc = cam.T_cam_world @ poses[k]
+        uv = project_cam(cam.K, cam.dist, CHARUCO.points()[det.ids] @ Tc[:3, :3].T + Tc[:3, 3])
+        errs.append(det.uv - uv)
+    e = np.concatenate(errs)
+    assert np.sqrt(np.mean(np.sum(e**2, axis=1))) < 2 * RENDER_CORNER_TOL_PX
+    assert np.abs(e.mean(axis=0)).max() < 0.02, "no bias"
+    monkeypatch.setattr(cal, "CHARUCO_UPSCALE_WIDTH", 0)
+    native = sum(d is not None for _, _, d in detections())
+    assert len(found) >= 6 and native <= len(found) // 3, (len(found), native)
+
+
 def test_board_poses_face_their_viewers():
     rig = ring()
     poses = calibsim.board_poses(rig, CHESS, 8, np.random.default_rng(0))

@@ -285,9 +285,12 @@ def test_cli_simulates_a_bvh_file(tmp_path):
 
 
 @pytest.mark.slow
-def test_calibrate_recovers_the_simulated_world(tmp_path):
-    """The calibration recording is what mvtrack calibrate reads; its floor board is the world."""
-    S.simulate(tmp_path, _opts(n_frames=1, size=(320, 240), calibration="chessboard", calib_frames=24,
+@pytest.mark.parametrize("board", ["chessboard", "charuco"])
+def test_calibrate_recovers_the_simulated_world(tmp_path, board):
+    """The calibration recording is what mvtrack calibrate reads; its floor board is the world
+    (the ChArUco board too: in 320x240 views its markers are found only upscaled, and the board
+    the simulator shows is one they are found on)."""
+    S.simulate(tmp_path, _opts(n_frames=1, size=(320, 240), calibration=board, calib_frames=24,
                                noise=1.0, seed=3, save_labels=False))
     r = CliRunner().invoke(main, ["-q", "calibrate", str(tmp_path / "rig_uncalibrated.yaml"),
                                   str(tmp_path / "calib.avi"), "--target", str(tmp_path / "target.yaml"),
