@@ -61,17 +61,24 @@ log = logging.getLogger(__name__)
 #: Fewest accepted views per camera for its intrinsics.
 MIN_VIEWS = 4
 #: Views the sector-based chessboard detector is tried on before it is given up
-#: for a recording in which it never found a board the classic detector missed.
+#: for a recording in which it never found a board the classic detector missed (and the upscaled
+#: search for one in which it never found a board the search at the views' size missed).
 SB_TRIAL = 60
 #: Fewest ChArUco corners in a view for it to count (partial views allowed).
 MIN_CHARUCO_CORNERS = 8
-#: ChArUco views narrower than this (px) are searched upscaled as well, by the integer factor that makes
-#: them at least this wide, and the search that finds more board corners counts: ArUco's marker
-#: candidates need a few pixels per marker cell. Measured on the simulator's 150 mm board in 320x240
-#: views of a 4 m ring, 40 frames of 4 views: views with the board found (8 corners or more, each next
-#: to found markers) 0 at the views' size, 20 at 2x, 31 at 3x, 35 at 4x. The corners are refined in
-#: the view itself either way.
-CHARUCO_UPSCALE_WIDTH = 1280
+#: Boards in views narrower than this (px) are searched upscaled as well, and the corners of a board
+#: found there refined there (measured, 19 such views of a 9x6 chessboard with 3-7 px squares in
+#: 320x240 views: reprojection RMS against the true camera 0.21 px refined at the views' size, 0.14
+#: upscaled; 0.81 -> 0.16 px for a board on the floor). ChArUco views: by the integer factor that makes them at least this
+#: wide, and the search that finds more board corners counts: ArUco's marker candidates need a few
+#: pixels per marker cell (measured on the simulator's former 150 mm board in 320x240 views of a 4 m
+#: ring, 40 frames of 4 views: views with the board found, 8 corners or more, each next to found
+#: markers, 0 at the views' size, 20 at 2x, 31 at 3x, 35 at 4x).
+BOARD_UPSCALE_WIDTH = 1280
+#: ... chessboards: by this factor, after both detectors missed the board at the views' size
+#: (measured: the simulator's 9x6 board of 120 mm squares on the floor, seen from 2.2 m high at 4 m in
+#: 320x240 views of a 5-camera ring: found in none of the 5 views at their size, in all 5 at 2x).
+CHESSBOARD_UPSCALE = 2
 #: A view whose sharpness is below this fraction of its camera's median is blurred.
 BLUR_REL = 0.55
 #: Mean corner motion (px) below which a view repeats an accepted view of that camera.
@@ -95,6 +102,13 @@ VIEW_RMS_REL = 5.0
 CORNER_WIN_FRAC = 0.4
 CORNER_WIN_MIN = 2
 CORNER_WIN_MAX = 10
+#: A refined corner farther than this (px) from where the homography of its neighbours on the board
+#: (within CORNER_NEIGHBOURS squares) puts it is dropped, the worst first (measured: in 320x240 views
+#: of a chessboard with squares of 3-4 px, OpenCV's detectors put two corners at a board's edge 2.0 and
+#: 5.4 px off, out of reach of the refinement, while the others were within 0.12 px; locally, lens
+#: distortion bends the grid by far less than this).
+CORNER_OUTLIER_PX = 1.0
+CORNER_NEIGHBOURS = 2.5
 #: Gaussian smoothing (px) of the grey image before sub-pixel corner refinement.
 CORNER_SMOOTH_SIGMA = 0.8
 #: Convergence of least squares (relative).
@@ -355,6 +369,34 @@ def refine_corners(grey: np.ndarray, uv: np.ndarray, win: int) -> np.ndarray:
     return out.reshape(-1, 2).astype(float)
 
 
+def consistent_corners(board_xy: np.ndarray, uv: np.ndarray, square: float) -> np.ndarray:
+    """(N,) bool: the corners that agree with their neighbours (see :data:`CORNER_OUTLIER_PX`).
+
+    ``board_xy`` (N, 2) the corners on the board (m), ``uv`` (N, 2) in the image, ``square`` (m).
+    """
+    import cv2
+
+    keep = np.ones(len(uv), bool)
+    near = np.linalg.norm(board_xy[:, None] - board_xy[None], axis=2) <= CORNER_NEIGHBOURS * square
+    np.fill_diagonal(near, False)
+    for _ in range(len(uv)):
+        err = np.zeros(len(uv))
+        for i in np.flatnonzero(keep):
+            nb = np.flatnonzero(near[i] & keep)
+            if len(nb) < 6:
+                continue
+            H, _ = cv2.findHomography(board_xy[nb].astype(np.float64), uv[nb].astype(np.float64), 0)
+            if H is None:
+                continue
+            q = H @ np.array([board_xy[i, 0], board_xy[i, 1], 1.0])
+            err[i] = np.hypot(*(q[:2] / q[2] - uv[i]))
+        worst = int(np.argmax(err))
+        if err[worst] <= CORNER_OUTLIER_PX:
+            break
+        keep[worst] = False
+    return keep
+
+
 def view_sharpness(grey: np.ndarray, uv: np.ndarray) -> float:
     """Edge sharpness of the board region: high-percentile gradient / contrast (~1 / edge width px)."""
     import cv2
@@ -381,46 +423,79 @@ class _BoardDiagnostics:
     marker_ids_seen: set = field(default_factory=set)
     sb_tries: int = 0
     sb_found: int = 0
+    up_tries: int = 0
+    up_found: int = 0
+
+
+def _find_chessboard(grey: np.ndarray, target: ChessboardTarget, sector_based: bool,
+                     diagnostics: _BoardDiagnostics | None):
+    """(n, 1, 2) float32 inner corners of the whole board in ``grey`` (OpenCV's order), or None."""
+    import cv2
+
+    size = (target.cols, target.rows)
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+    ok, corners = cv2.findChessboardCorners(grey, size, flags=flags)
+    if ok:
+        return corners
+    if not sector_based:
+        return None
+    ok, corners = cv2.findChessboardCornersSB(grey, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if diagnostics is not None:
+        diagnostics.sb_tries += 1
+        diagnostics.sb_found += int(ok)
+    return corners if ok else None
+
+
+def _from_upscaled(uv, s: int) -> np.ndarray:
+    """Pixel coordinates in an image upscaled ``s`` times by cv2.resize -> in the image (cv2.resize
+    puts pixel centres at (x + 0.5) * s - 0.5)."""
+    return ((np.asarray(uv, np.float32) + 0.5) / s - 0.5).astype(np.float32)
 
 
 def detect_board(image: np.ndarray, target: ChessboardTarget | CharucoTarget,
                  camera: int = 0, frame: int = 0, detector=None,
                  diagnostics: _BoardDiagnostics | None = None,
-                 sector_based: bool = True) -> Detection | None:
+                 sector_based: bool = True, upscaled: bool = True) -> Detection | None:
     """Find the board in one view; ``None`` when it is not found (whole, for a chessboard).
 
     ``detector``: a reusable ``cv2.aruco.CharucoDetector`` for ChArUco targets.
     Chessboards: OpenCV's classic detector, then (``sector_based``) the
     slower sector-based one, which finds small and oblique boards the classic
-    one misses. ``diagnostics.sb_tries``/``sb_found`` count its calls and finds.
+    one misses, then (``upscaled``, views narrower than :data:`BOARD_UPSCALE_WIDTH`)
+    both in the view upscaled by :data:`CHESSBOARD_UPSCALE`. ``diagnostics.sb_tries``/``sb_found``
+    and ``up_tries``/``up_found`` count those calls and finds. Corners found in an upscaled view
+    are refined there (:data:`BOARD_UPSCALE_WIDTH`) and returned in the view's pixels.
     """
     import cv2
 
     grey = to_grey(image)
     if isinstance(target, ChessboardTarget):
-        size = (target.cols, target.rows)
-        flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
-        ok, corners = cv2.findChessboardCorners(grey, size, flags=flags)
-        if not ok:
-            if not sector_based:
-                return None
-            ok, corners = cv2.findChessboardCornersSB(grey, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+        corners = _find_chessboard(grey, target, sector_based, diagnostics)
+        img, s = grey, 1   # the image the corners are refined in, its scale
+        if corners is None and upscaled and grey.shape[1] < BOARD_UPSCALE_WIDTH:
+            big = cv2.resize(grey, None, fx=CHESSBOARD_UPSCALE, fy=CHESSBOARD_UPSCALE, interpolation=cv2.INTER_CUBIC)
+            corners = _find_chessboard(big, target, sector_based, None)
             if diagnostics is not None:
-                diagnostics.sb_tries += 1
-                diagnostics.sb_found += int(ok)
-            if not ok:
-                return None
+                diagnostics.up_tries += 1
+                diagnostics.up_found += int(corners is not None)
+            img, s = big, CHESSBOARD_UPSCALE
+        if corners is None:
+            return None
         grid = corners.reshape(target.rows, target.cols, 2)
-        grid, ambiguous = canonical_chessboard_order(grid, grey, target)
+        grid, ambiguous = canonical_chessboard_order(grid, img, target)
         uv = grid.reshape(-1, 2)
         # the smaller spacing counts: a foreshortened board's squares are narrow one way
         sq = float(min(np.percentile(np.linalg.norm(np.diff(grid, axis=1), axis=2), 20),
                        np.percentile(np.linalg.norm(np.diff(grid, axis=0), axis=2), 20)))
-        uv = refine_corners(grey, uv, corner_window(sq))
-        return Detection(camera, frame, target.ids(), uv, view_sharpness(grey, uv), ambiguous)
+        uv = refine_corners(img, uv, corner_window(sq))
+        if s > 1:
+            uv = _from_upscaled(uv, s).astype(float)
+        ids = target.ids()
+        ok = consistent_corners(target.points()[ids, :2], uv, target.square)
+        return Detection(camera, frame, ids[ok], uv[ok], view_sharpness(grey, uv), ambiguous)
     if detector is None:
         detector = make_charuco_detector(target)
-    ch_corners, ch_ids, m_corners, m_ids = detect_charuco(detector, grey)
+    ch_corners, ch_ids, m_corners, m_ids, img, s = detect_charuco(detector, grey)
     if m_ids is not None and diagnostics is not None:
         diagnostics.marker_ids_seen.update(int(i) for i in np.ravel(m_ids))
     if ch_ids is None or len(ch_ids) < MIN_CHARUCO_CORNERS:
@@ -449,9 +524,14 @@ def detect_board(image: np.ndarray, target: ChessboardTarget | CharucoTarget,
     if free.sum() < MIN_CHARUCO_CORNERS:
         return None
     ids, uv = ids[free], uv[free]
-    painted = paint_out_markers(grey, m_corners, target)
+    painted = paint_out_markers(img, m_corners, target)
     uv = refine_corners(painted, uv, corner_window(sq))
-    return Detection(camera, frame, ids, uv, view_sharpness(grey, uv), False)
+    if s > 1:
+        uv = _from_upscaled(uv, s).astype(float)
+    ok = consistent_corners(target.points()[ids, :2], uv, target.square)
+    if ok.sum() < MIN_CHARUCO_CORNERS:
+        return None
+    return Detection(camera, frame, ids[ok], uv[ok], view_sharpness(grey, uv), False)
 
 
 def charuco_corner_markers(target: CharucoTarget) -> list[tuple[int, ...]]:
@@ -497,27 +577,22 @@ def paint_out_markers(grey: np.ndarray, marker_corners, target: CharucoTarget) -
 
 def detect_charuco(detector, grey: np.ndarray):
     """``detector.detectBoard`` of ``grey`` (H, W) uint8, and of it upscaled (see
-    :data:`CHARUCO_UPSCALE_WIDTH`); the result with more ChArUco corners, its corners (charuco
-    (n, 1, 2), markers (1, 4, 2) each) in ``grey``'s pixels."""
+    :data:`BOARD_UPSCALE_WIDTH`): the result with more ChArUco corners, as (charuco corners (n, 1, 2),
+    their ids, marker corners ((1, 4, 2) each), their ids, the image they are in, its scale: 1 for
+    ``grey`` itself)."""
     import cv2
 
-    best = detector.detectBoard(grey)
-    s = -(-CHARUCO_UPSCALE_WIDTH // grey.shape[1])
+    best = detector.detectBoard(grey) + (grey, 1)
+    s = -(-BOARD_UPSCALE_WIDTH // grey.shape[1])
     if s < 2:
         return best
     big = cv2.resize(grey, None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
-    ch_c, ch_i, m_c, m_i = detector.detectBoard(big)
+    up = detector.detectBoard(big) + (big, s)
 
     def count(ids):
         return 0 if ids is None else len(ids)
 
-    if count(ch_i) <= count(best[1]):
-        return best
-
-    def back(uv):   # cv2.resize puts pixel centres at (x + 0.5) * s - 0.5
-        return ((np.asarray(uv, np.float32) + 0.5) / s - 0.5).astype(np.float32)
-
-    return (back(ch_c), ch_i, None if m_c is None else tuple(back(c) for c in m_c), m_i)
+    return up if count(up[1]) > count(best[1]) else best
 
 
 def make_charuco_detector(target: CharucoTarget):
@@ -596,7 +671,8 @@ class BoardCollector:
             # been tried often without finding anything the classic one missed,
             # this recording does not need it
             sb = dg.sb_tries < SB_TRIAL or dg.sb_found > 0
-            det = detect_board(img, self.target, i, frame, self._detector, dg, sector_based=sb)
+            up = dg.up_tries < SB_TRIAL or dg.up_found > 0   # (the same for the upscaled search)
+            det = detect_board(img, self.target, i, frame, self._detector, dg, sector_based=sb, upscaled=up)
             if det is None:
                 continue
             self.detections.append(det)

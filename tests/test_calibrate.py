@@ -246,9 +246,57 @@ def test_small_charuco_views_are_searched_upscaled(monkeypatch):
     e = np.concatenate(errs)
     assert np.sqrt(np.mean(np.sum(e**2, axis=1))) < 2 * RENDER_CORNER_TOL_PX
     assert np.abs(e.mean(axis=0)).max() < 0.02, "no bias"
-    monkeypatch.setattr(cal, "CHARUCO_UPSCALE_WIDTH", 0)
+    monkeypatch.setattr(cal, "BOARD_UPSCALE_WIDTH", 0)
     native = sum(d is not None for _, _, d in detections())
     assert len(found) >= 6 and native <= len(found) // 3, (len(found), native)
+
+
+def test_consistent_corners_drops_what_the_neighbours_contradict():
+    """A distorted, foreshortened 9x6 grid: two neighbouring corners 2 and 5 px off are dropped, the
+    worst first, and no other (a homography of the neighbours follows the bend of the lens)."""
+    board = ChessboardTarget((9, 6), 0.1)
+    cam = Camera("c", (320, 240), np.array([[300.0, 0, 159.5], [0, 300, 119.5], [0, 0, 1]]),
+                 np.array([-0.3, 0.1, 0.0, 0.0, 0.0]), look_at(np.array([0.0, -1.2, 1.0]), np.zeros(3)),
+                 np.array([0.0, -1.2, 1.0]))
+    pts = board.points() - np.array([0.4, 0.25, 0.0])
+    uv = project_cam(cam.K, cam.dist, pts @ cam.T_cam_world[:3, :3].T + cam.T_cam_world[:3, 3])
+    rng = np.random.default_rng(2)
+    uv = uv + rng.normal(0, 0.05, uv.shape)
+    assert cal.consistent_corners(board.points()[:, :2], uv, board.square).all()
+    bad = uv.copy()
+    bad[27] += [2.0, 0.0]
+    bad[36] += [0.0, -5.0]
+    keep = cal.consistent_corners(board.points()[:, :2], bad, board.square)
+    assert sorted(np.flatnonzero(~keep)) == [27, 36]
+
+
+def test_small_oblique_chessboards_are_found_upscaled(monkeypatch):
+    """A 9x6 board of 120 mm squares on the floor, seen from 2.2 m high at 4-5 m in 320x240 views
+    (squares 3-8 px, foreshortened): missed at the views' size, found in the upscaled views, and
+    its corners, refined there, are where the cameras project them."""
+    rig = ring(n=5, radius=4.5, height=2.2, size=(320, 240), f=300.0, look=(0.0, 0.0, 1.0), dist=np.zeros(5))
+    board = ChessboardTarget((9, 6), 0.12)
+    T = calibsim.floor_board_pose(board, origin=(-0.5, 0.3, 0.0))
+    rng = np.random.default_rng(4)
+    views = [(cam, calibsim.render_board(cam, board, T, rng=rng)) for cam in rig.cameras]
+    assert all(calibsim.board_sees_whole(cam, board, T) for cam, _ in views)
+    dets = [(cam, cal.detect_board(img, board, i, 0)) for i, (cam, img) in enumerate(views)]
+    found = [(cam, d) for cam, d in dets if d is not None]
+    assert len(found) >= 4, len(found)
+    errs = []
+    for cam, d in found:
+        Tc = cam.T_cam_world @ T
+        uv = project_cam(cam.K, cam.dist, board.points()[d.ids] @ Tc[:3, :3].T + Tc[:3, 3])
+        e = np.linalg.norm(d.uv - uv, axis=1)
+        # squares of 3.4 px across: about 0.3 px of noise, no corner that its neighbours contradict
+        assert np.sqrt(np.mean(e**2)) < 0.4 and e.max() < 1.2, (cam.name, e.max())
+        assert len(d.ids) >= 0.9 * board.n_points
+        errs.append(d.uv - uv)
+    assert np.abs(np.concatenate(errs).mean(axis=0)).max() < 0.1, "no bias"
+    diag = cal._BoardDiagnostics()
+    native = [cal.detect_board(img, board, i, 0, diagnostics=diag, upscaled=False) for i, (_, img) in enumerate(views)]
+    assert sum(d is not None for d in native) <= len(found) // 2
+    assert diag.up_tries == 0
 
 
 def test_board_poses_face_their_viewers():
