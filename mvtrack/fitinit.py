@@ -206,6 +206,14 @@ DEFAULT_ITERATIONS = {"torso": 10, "limbs": 10, "all": 12, "body": 12, "search":
 #: runs again at full size (one round), where a forearm against the trunk is
 #: wide enough to tell (on the shipped pitch sample: 63 -> 10 mm).
 DEFAULT_SCHEDULE = (("limbs", "all"), ("search", "all"), ("search", "all"))
+#: Fits of a first frame (the fit-init command), each with its own seed of the limb search; the best
+#: mean silhouette IoU wins. The search lands in different places: measured on the first frames of
+#: 19 simulated recordings (the harness's fast motions and walk, MJPG and mp4v ones, rigs of 2-8
+#: cameras, small and large bodies), each from its guess.yaml, mean joint error summed over them
+#: 292.4 mm with one seed, 261.4 with the best of 3 by IoU, 261.7 with the best of 5 (the shipped
+#: pitch sample with its true cameras: 9.7, 25.6, 9.8, 18.5, 18.6 mm for seeds 0-4, and the highest
+#: IoU was the lowest error).
+FIT_INIT_RESTARTS = 3
 
 
 @dataclass(frozen=True)
@@ -247,6 +255,10 @@ class FitOptions:
             pixels of its colour like a silhouette, which places limbs seen
             against the trunk.
         colour_levels: pyramid levels at which the colour terms are used.
+        restarts: fits with as many seeds of the limb search (``seed``, ``seed + 1``, ...), of
+            which the one whose silhouettes match best (mean IoU) is kept; 1 without a search
+            stage (the fit is deterministic then). The fit-init command uses
+            :data:`FIT_INIT_RESTARTS`.
     """
 
     levels: tuple[int, ...] = DEFAULT_LEVELS
@@ -266,6 +278,7 @@ class FitOptions:
     photo_weight: float = PHOTO_WEIGHT
     colour_weight: float = COLOUR_WEIGHT
     colour_levels: tuple[int, ...] = COLOUR_LEVELS
+    restarts: int = 1
 
     def replace(self, **kw) -> "FitOptions":
         return replace(self, **kw)
@@ -1710,6 +1723,25 @@ def fit_pose(cameras: Sequence[Camera], body: Body, masks: Sequence[np.ndarray],
     _check_inputs(cameras, masks, views)
     if len(options.schedule) != len(options.levels):
         raise ValueError("options.schedule needs one stage list per level")
+    if options.restarts < 1:
+        raise ValueError(f"options.restarts must be at least 1, got {options.restarts}")
+    searches = any("search" in s for s in options.schedule)
+    n = options.restarts if searches else 1
+    best = None
+    for k in range(n):
+        res = _fit_once(cameras, body, masks, init, options.replace(seed=options.seed + k), views)
+        if n > 1:
+            log.debug("fit-init: restart %d of %d (seed %d): mean IoU %.4f", k + 1, n, options.seed + k,
+                      float(np.mean(res.iou_after)))
+        if best is None or float(np.mean(res.iou_after)) > float(np.mean(best.iou_after)):
+            best = res
+    return replace(best, seconds=time.perf_counter() - t0)
+
+
+def _fit_once(cameras: Sequence[Camera], body: Body, masks: Sequence[np.ndarray], init: Pose,
+              options: FitOptions, views: Sequence[np.ndarray] | None) -> FitResult:
+    """:func:`fit_pose` with one seed (inputs checked)."""
+    t0 = time.perf_counter()
     schedule = [tuple(s) for s in options.schedule]
     if options.fit_body and not any("body" in s for s in schedule):
         for k in range(max(0, len(schedule) - BODY_LEVELS), len(schedule)):

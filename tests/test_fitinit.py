@@ -253,6 +253,30 @@ def test_fit_from_a_guess_15cm_and_20deg_off(body, cams, seed):
     assert seconds < 60.0      # typically 1-3 s; a generous bound for loaded test machines
 
 
+def test_restarts_keep_the_best_silhouette_match(body, cams):
+    """restarts=2 runs the seeds 0 and 1 and keeps the fit with the higher mean IoU (the same pose as
+    that seed's own fit); the fit-init command's default is FIT_INIT_RESTARTS; a fit without a
+    search stage is deterministic and runs once."""
+    from mvtrack.cli.fit_init import fit_init_cmd
+    from mvtrack.fitinit import FIT_INIT_RESTARTS
+
+    rng = np.random.default_rng(3)
+    truth = walking_pose(body, rng)
+    views, bgs = render_views(body, cams, truth, rng)
+    masks = masks_of(views, bgs)
+    init = perturbed(truth, rng)
+    singles = [fit_pose(cams, body, masks, init, FitOptions(seed=k), views=views) for k in (0, 1)]
+    both = fit_pose(cams, body, masks, init, FitOptions(restarts=2), views=views)
+    means = [float(np.mean(r.iou_after)) for r in singles]
+    print("mean IoU of seeds 0, 1:", means)
+    best = singles[int(np.argmax(means))]
+    assert float(np.mean(both.iou_after)) == max(means)
+    np.testing.assert_allclose(both.T_world_part, best.T_world_part)
+    assert next(p for p in fit_init_cmd.params if p.name == "restarts").default == FIT_INIT_RESTARTS
+    with pytest.raises(ValueError, match="restarts must be at least 1, got 0"):
+        fit_pose(cams, body, masks, init, FitOptions(restarts=0))
+
+
 def test_fit_silhouettes_only(body, cams):
     """Without the colour classes (no views) the silhouettes alone still converge.
 

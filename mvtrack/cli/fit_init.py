@@ -160,10 +160,12 @@ def _print_table(names, before, after, err: bool = False) -> None:
 @click.option("--colours/--no-colours", default=True, show_default=True,
               help="Also fit groups of similarly coloured parts to the pixels of their colour "
                    "(places limbs seen against the trunk).")
+@click.option("--restarts", type=click.IntRange(min=1), default=3, show_default=True,
+              help="Fits with different seeds of the limb search; the best silhouette match is kept.")
 @click.option("--json", "as_json", is_flag=True, help="Print the IoU report as JSON instead of a table.")
 @click.option("-o", "--output", required=True, help="Initial pose (.jsonl, one line), - for stdout.")
 def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, frame, background,
-                 fit_body_path, overlay_dir, edges, colours, as_json, output):
+                 fit_body_path, overlay_dir, edges, colours, restarts, as_json, output):
     """Fit the body model to frame --frame of the VIDEO(s) of a calibrated RIG.
 
     From a rough guess (a pose file, a YAML description, or --at/--heading/
@@ -239,7 +241,7 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
             init = pose_from_spec(body, spec)
 
     opts = FitOptions(fit_body=fit_body_path is not None, edge_weight=edges,
-                      colour_weight=FitOptions().colour_weight if colours else 0.0)
+                      colour_weight=FitOptions().colour_weight if colours else 0.0, restarts=restarts)
     res = fit_pose(cams, body, masks, init, opts, views=views)
     status = "ok" if float(np.mean(res.iou_after)) >= MIN_GOOD_IOU else "poor_fit"
     if status != "ok":
