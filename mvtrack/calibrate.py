@@ -125,7 +125,16 @@ DISTORTION_MODELS = {
     "k1k2p1p2": (0, 1, 2, 3),
     "full": (0, 1, 2, 3, 4),
 }
-DEFAULT_DISTORTION = "k1k2p1p2"
+#: ``auto``: the model of these with the lowest Bayesian information criterion of the per-camera
+#: intrinsic fits, summed over the rig (N ln(RSS / N) + k ln N, N residuals, k intrinsic parameters):
+#: a term is estimated when the corners say it is there. Measured on the shipped sample (no lens
+#: distortion, 19-21 views per camera of 320x240): k1k2p1p2 put the cameras' relative rotations
+#: 0.03-0.10 deg and centres 5-7 mm off, no distortion 0.03-0.06 deg and 2-3 mm (auto picks none);
+#: on the test ring's lenses (k1 -0.06 to -0.11, k2 up to 0.027) it picks k1, and on a simulated 6-camera
+#: ring with k1 -0.25, k2 0.08 (`simulate --dist -0.25,0.08`) k1 too, the cameras' centres within 2-5 mm
+#: and rotations within 0.2 deg of the truth (k1k2p1p2: 10-20 mm, 0.17-0.34 deg).
+AUTO_DISTORTION = ("none", "k1", "k1k2", "k1k2p1p2")
+DEFAULT_DISTORTION = "auto"
 #: Board flip resolution: the two candidates of a symmetric board's view must
 #: differ by at least this factor in pose discrepancy to be told apart.
 FLIP_MARGIN = 2.0
@@ -158,7 +167,7 @@ class CalibrationOptions:
     """Knobs of :func:`calibrate_boards` and :func:`calibrate_object`.
 
     Attributes:
-        distortion: a key of :data:`DISTORTION_MODELS`.
+        distortion: a key of :data:`DISTORTION_MODELS`, or ``auto`` (:data:`AUTO_DISTORTION`).
         reference_frame: video frame whose board pose defines the world.
         reference_camera: name of the camera whose first view of the board defines the world.
         floor: the reference board lies on the floor (world z up, see the module doc).
@@ -228,11 +237,13 @@ class CalibrationResult:
     rejected: dict[str, int]
     target: Target
     edges: dict = field(default_factory=dict)
+    distortion: str | None = None
 
     def to_dict(self) -> dict:
-        return {"target": self.target.describe(), "world": self.world,
-                "rejected_views": self.rejected,
-                "cameras": [r.to_dict() for r in self.reports]}
+        out = {"target": self.target.describe(), "world": self.world}
+        if self.distortion is not None:
+            out["distortion"] = self.distortion
+        return {**out, "rejected_views": self.rejected, "cameras": [r.to_dict() for r in self.reports]}
 
 
 # ---- small vector helpers -----------------------------------------------------------
@@ -822,6 +833,34 @@ def calibrate_intrinsics(camera: Camera, views: list[Detection], target: Target,
     return np.asarray(K, float), dist, Ts, errs
 
 
+def select_distortion(rig: Rig, views: list[Detection], target: Target, min_views: int = MIN_VIEWS) -> str:
+    """The model of :data:`AUTO_DISTORTION` with the lowest BIC of the cameras' intrinsic fits.
+
+    ``views``: the detections the cameras are calibrated from (a camera with fewer than
+    ``min_views`` is left to the caller's error).
+    """
+    best, scores = None, []
+    for model in AUTO_DISTORTION:
+        rss, n, k = 0.0, 0, 0
+        for c, cam in enumerate(rig.cameras):
+            vs = [d for d in views if d.camera == c]
+            if len(vs) < min_views:
+                continue
+            _, _, _, errs = calibrate_intrinsics(cam, vs, target, model)
+            counts = np.array([len(d.ids) for d in vs])
+            rss += float(np.sum(counts * errs**2))   # errs: per-view RMS over the view's points
+            n += 2 * int(counts.sum())
+            k += 4 + len(DISTORTION_MODELS[model])
+        if n == 0:
+            return AUTO_DISTORTION[-1]
+        bic = n * np.log(max(rss, 1e-300) / n) + k * np.log(n)
+        scores.append(f"{model} {bic:.1f}")
+        if best is None or bic < best[0]:
+            best = (bic, model)
+    log.info("distortion model %s (BIC: %s)", best[1], ", ".join(scores))
+    return best[1]
+
+
 # ---- extrinsics: chaining through shared frames ------------------------------------
 def board_flip(target: Target) -> np.ndarray:
     """(4, 4) the 180° turn of a board about its centre normal (maps the board onto itself)."""
@@ -1238,9 +1277,9 @@ def calibrate_boards(rig: Rig, detections: list[Detection], target: ChessboardTa
     ``source`` names the recording in error messages.
     """
     options = options or CalibrationOptions()
-    if options.distortion not in DISTORTION_MODELS:
+    if options.distortion not in DISTORTION_MODELS and options.distortion != "auto":
         raise CalibrationError(f"unknown distortion model {options.distortion!r} (known: "
-                               f"{', '.join(DISTORTION_MODELS)})")
+                               f"{', '.join(DISTORTION_MODELS)}, auto)")
     names = rig.names
     n_cam = len(names)
     if not detections:
@@ -1251,6 +1290,9 @@ def calibrate_boards(rig: Rig, detections: list[Detection], target: ChessboardTa
                                    f"({target.describe()})")
     ref_frame, ref_cam = _reference(detections, rig, options)
     kept, rejected = select_views(detections, n_cam, options.max_views, keep_frames=[ref_frame])
+    model = options.distortion
+    if model == "auto":
+        model = "none" if options.fix_intrinsics else select_distortion(rig, kept, target, options.min_views)
     fixed = None
     Ks, dists, obs, ambiguous = [], [], {}, set()
     for c, cam in enumerate(rig.cameras):
@@ -1265,7 +1307,7 @@ def calibrate_boards(rig: Rig, detections: list[Detection], target: ChessboardTa
                 raise CalibrationError(f"camera {cam.name}: --fix-intrinsics needs K and dist in "
                                        "the input rig")
             fixed = (cam.K, cam.dist)
-        K, dist, Ts, errs = calibrate_intrinsics(cam, views, target, options.distortion, fixed)
+        K, dist, Ts, errs = calibrate_intrinsics(cam, views, target, model, fixed)
         limit = max(VIEW_RMS_MIN_PX, VIEW_RMS_REL * float(np.median(errs)))
         bad = [i for i, e in enumerate(errs) if e > limit and views[i].frame != ref_frame]
         if bad and len(views) - len(bad) >= options.min_views:
@@ -1274,7 +1316,7 @@ def calibrate_boards(rig: Rig, detections: list[Detection], target: ChessboardTa
             drop = {(views[i].camera, views[i].frame) for i in bad}
             kept = [d for d in kept if (d.camera, d.frame) not in drop]
             views = [v for i, v in enumerate(views) if i not in set(bad)]
-            K, dist, Ts, errs = calibrate_intrinsics(cam, views, target, options.distortion, fixed)
+            K, dist, Ts, errs = calibrate_intrinsics(cam, views, target, model, fixed)
         log.info("camera %s: %d views, intrinsic RMS %.3f px, fx %.1f fy %.1f", cam.name,
                  len(views), float(np.sqrt(np.mean(errs**2))), K[0, 0], K[1, 1])
         Ks.append(K)
@@ -1302,7 +1344,7 @@ def calibrate_boards(rig: Rig, detections: list[Detection], target: ChessboardTa
     before = rms_per_camera(used, initial, chain.T_world_board, target)
     Ks, dists, T_wc, T_wb, err, keep = bundle_adjust(
         used, target, Ks, dists, chain.T_world_cam, chain.T_world_board, ref_frame, n_cam,
-        options.distortion, options.fix_intrinsics)
+        model, options.fix_intrinsics)
     final = rig.with_cameras([_cam_from_T(cam, Ks[c], dists[c], T_wc[c])
                               for c, cam in enumerate(rig.cameras)])
     # reports over the points kept by the adjustment
@@ -1319,7 +1361,8 @@ def calibrate_boards(rig: Rig, detections: list[Detection], target: ChessboardTa
             origin_px=origin_pixel(cam), rms_before_px=before[c][0]))
     world = {"kind": "floor" if options.floor else "board", "frame": int(ref_frame),
              "camera": names[ref_cam], "floor": bool(options.floor)}
-    return CalibrationResult(final, initial, reports, world, T_wb, used, rejected, target)
+    return CalibrationResult(final, initial, reports, world, T_wb, used, rejected, target,
+                             distortion=None if options.fix_intrinsics else model)
 
 
 # ---- the object method (the paper's section 2.3) ------------------------------------
@@ -2033,6 +2076,8 @@ def report_table(result: CalibrationResult) -> str:
     else:
         head = (f"world: board frame in frame {w['frame']} (seen by {w['camera']}), "
                 "origin at its first inner corner")
+    if result.distortion is not None:
+        head += f"; lens distortion estimated: {result.distortion}"
     lines = [head,
              f"{'camera':<10} {'frames':>6} {'points':>7} {'rms px':>8} {'max px':>8} {'fx':>9} "
              f"{'fy':>9}  {'centre x y z (m)':<26} origin (u, v)"]

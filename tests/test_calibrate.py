@@ -395,6 +395,30 @@ def chess_detections(chess_recording):
 
 
 @pytest.mark.slow
+def test_auto_distortion_estimates_the_terms_the_lenses_have(chess_recording, chess_detections):
+    """The ring's lenses have k1 -0.06..-0.11 (k2 0.015..0.027, which the boards' corners barely
+    reach): auto estimates k1 and the calibration is accurate; the same board poses through
+    distortion-free lenses: auto estimates none."""
+    rig, poses, frames, _ = chess_recording
+    dets = chess_detections.detections
+    model = cal.select_distortion(rig, dets, CHESS)
+    assert model in ("k1", "k1k2", "k1k2p1p2")
+    res = cal.calibrate_boards(rig, dets, CHESS, cal.CalibrationOptions(reference_frame=3))
+    assert res.distortion == model and res.to_dict()["distortion"] == model
+    assert cal.report_table(res).splitlines()[0].endswith(f"; lens distortion estimated: {model}")
+    assert_accurate(errors_vs_truth(res.rig, rig, poses[3]), res.reports)
+    for cam, true in zip(res.rig.cameras, rig.cameras):
+        assert cam.dist[0] == pytest.approx(true.dist[0], abs=0.02)
+    # the same board poses seen through distortion-free lenses
+    flat = ring(height=2.5, look=(0, 0, 0.5), dist=np.zeros(5))
+    rng = np.random.default_rng(11)
+    col = cal.BoardCollector(flat, CHESS)
+    for k, views in enumerate(calibsim.synthesize_calibration(flat, CHESS, len(poses), rng, poses=poses)):
+        col.add(k, views)
+    assert cal.select_distortion(flat, col.detections, CHESS) == "none"
+
+
+@pytest.mark.slow
 def test_chessboard_board_world_and_table(chess_recording, chess_detections):
     """Without --floor the world is the board frame of the reference frame."""
     rig, poses, _, _ = chess_recording

@@ -38,8 +38,10 @@ log = logging.getLogger(__name__)
                    "floor z = 0, origin at its first inner corner.")
 @click.option("--frame", "object_frame", type=click.IntRange(min=0), default=0, show_default=True,
               help="Object targets: the frame to fit.")
-@click.option("--distortion", type=click.Choice(["none", "k1", "k1k2", "k1k2p1p2", "full"]),
-              default="k1k2p1p2", show_default=True, help="Boards: lens distortion terms to estimate.")
+@click.option("--distortion", type=click.Choice(["auto", "none", "k1", "k1k2", "k1k2p1p2", "full"]),
+              default="auto", show_default=True,
+              help="Boards: lens distortion terms to estimate (auto: of none, k1, k1k2 and k1k2p1p2 the "
+                   "one the corners support, by the Bayesian information criterion).")
 @click.option("--fix-intrinsics", is_flag=True,
               help="Boards: keep the input rig's K and dist, solve the extrinsics only.")
 @click.option("--max-views", type=click.IntRange(min=1), default=None,
