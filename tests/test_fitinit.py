@@ -621,7 +621,7 @@ def test_cli_fit_init_warns_of_a_body_that_does_not_match(recording, tmp_path):
     matching body reaches, and fit-init says so (with the remedy); a matching body says nothing."""
     rec, _ = recording
     args = ["fit-init", rec / "rig.yaml", rec / "video.avi", "--guess", rec / "guess.yaml",
-            "--background", rec / "background.avi", "-o", tmp_path / "init.jsonl"]
+            "--background", rec / "background.avi", "-o", tmp_path / "init.jsonl", "--restarts", "1"]
     small = run_cli(args + ["--body", "configs/body_small.yaml"])
     assert small.exit_code == 0, small.output
     text = small.output + (small.stderr if small.stderr_bytes is not None else "")
