@@ -64,6 +64,10 @@ MIN_VIEWS = 4
 #: for a recording in which it never found a board the classic detector missed (and the upscaled
 #: search for one in which it never found a board the search at the views' size missed).
 SB_TRIAL = 60
+#: Views wider than this (px) are searched by the sector-based chessboard detector in a copy reduced by
+#: the integer factor that brings them below it (the corners are refined at full size): measured on a
+#: 4032x3024 photo without a board, 7.0 s at full size.
+SB_MAX_WIDTH = 1600
 #: Fewest ChArUco corners in a view for it to count (partial views allowed).
 MIN_CHARUCO_CORNERS = 8
 #: Boards in views narrower than this (px) are searched upscaled as well, and the corners of a board
@@ -450,10 +454,15 @@ def _find_chessboard(grey: np.ndarray, target: ChessboardTarget, sector_based: b
         return corners
     if not sector_based:
         return None
-    ok, corners = cv2.findChessboardCornersSB(grey, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+    f = -(-grey.shape[1] // SB_MAX_WIDTH)   # large photos: the sector-based search in a reduced copy
+    small = grey if f < 2 else cv2.resize(grey, (grey.shape[1] // f, grey.shape[0] // f),
+                                          interpolation=cv2.INTER_AREA)
+    ok, corners = cv2.findChessboardCornersSB(small, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
     if diagnostics is not None:
         diagnostics.sb_tries += 1
         diagnostics.sb_found += int(ok)
+    if ok and f >= 2:
+        corners = ((corners + 0.5) * f - 0.5).astype(np.float32)   # INTER_AREA by f: centres at (x + 0.5) / f - 0.5
     return corners if ok else None
 
 
