@@ -64,10 +64,11 @@ MIN_VIEWS = 4
 #: for a recording in which it never found a board the classic detector missed (and the upscaled
 #: search for one in which it never found a board the search at the views' size missed).
 SB_TRIAL = 60
-#: Views wider than this (px) are searched by the sector-based chessboard detector in a copy reduced by
-#: the integer factor that brings them below it (the corners are refined at full size): measured on a
-#: 4032x3024 photo without a board, 7.0 s at full size.
-SB_MAX_WIDTH = 1600
+#: Views wider than this (px) are searched by the chessboard detectors in a copy reduced by the integer
+#: factor that brings them to this width or below (the corners are refined at full size): measured on a
+#: 4032x3024 image of noise (uniform, 20 grey levels) without a board, OpenCV's classic detector took
+#: 494 s at full size and 0.02 s at a third of it, the sector-based one 1.3 and 0.15 s.
+DETECT_MAX_WIDTH = 2000
 #: Fewest ChArUco corners in a view for it to count (partial views allowed).
 MIN_CHARUCO_CORNERS = 8
 #: Boards in views narrower than this (px) are searched upscaled as well, and the corners of a board
@@ -444,26 +445,28 @@ class _BoardDiagnostics:
 
 def _find_chessboard(grey: np.ndarray, target: ChessboardTarget, sector_based: bool,
                      diagnostics: _BoardDiagnostics | None):
-    """(n, 1, 2) float32 inner corners of the whole board in ``grey`` (OpenCV's order), or None."""
+    """(n, 1, 2) float32 inner corners of the whole board in ``grey`` (OpenCV's order), or None.
+
+    Views wider than :data:`DETECT_MAX_WIDTH` are searched in a copy reduced by an integer factor
+    (the corners returned in ``grey``'s pixels, for the refinement at full size)."""
     import cv2
 
-    size = (target.cols, target.rows)
-    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
-    ok, corners = cv2.findChessboardCorners(grey, size, flags=flags)
-    if ok:
-        return corners
-    if not sector_based:
-        return None
-    f = -(-grey.shape[1] // SB_MAX_WIDTH)   # large photos: the sector-based search in a reduced copy
+    f = -(-grey.shape[1] // DETECT_MAX_WIDTH)
     small = grey if f < 2 else cv2.resize(grey, (grey.shape[1] // f, grey.shape[0] // f),
                                           interpolation=cv2.INTER_AREA)
-    ok, corners = cv2.findChessboardCornersSB(small, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
-    if diagnostics is not None:
-        diagnostics.sb_tries += 1
-        diagnostics.sb_found += int(ok)
-    if ok and f >= 2:
-        corners = ((corners + 0.5) * f - 0.5).astype(np.float32)   # INTER_AREA by f: centres at (x + 0.5) / f - 0.5
-    return corners if ok else None
+    size = (target.cols, target.rows)
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+    ok, corners = cv2.findChessboardCorners(small, size, flags=flags)
+    if not ok and sector_based:
+        ok, corners = cv2.findChessboardCornersSB(small, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if diagnostics is not None:
+            diagnostics.sb_tries += 1
+            diagnostics.sb_found += int(ok)
+    if not ok:
+        return None
+    if f >= 2:   # INTER_AREA by f puts pixel centres at (x + 0.5) / f - 0.5
+        corners = ((corners + 0.5) * f - 0.5).astype(np.float32)
+    return corners
 
 
 def _from_upscaled(uv, s: int) -> np.ndarray:

@@ -299,26 +299,26 @@ def test_small_oblique_chessboards_are_found_upscaled(monkeypatch):
     assert diag.up_tries == 0
 
 
-def test_large_views_search_sector_based_in_a_reduced_copy(monkeypatch):
-    """A 1920x1080 view the classic detector is made to miss: the sector-based detector runs on a
-    half-size copy (SB_MAX_WIDTH) and the corners, refined at full size, are where the camera
-    projects them."""
-    rig = ring(n=1, radius=3.0, size=(1920, 1080), f=1500.0, dist=np.zeros(5))
+def test_large_views_are_searched_in_a_reduced_copy(monkeypatch):
+    """A 2560x1440 view: both detectors search a half-size copy (DETECT_MAX_WIDTH; OpenCV's classic one
+    can take minutes on a large textured photo), and the corners, refined at full size, are where
+    the camera projects them."""
+    rig = ring(n=1, radius=3.0, size=(2560, 1440), f=2000.0, dist=np.zeros(5))
     cam = rig.cameras[0]
     rng = np.random.default_rng(9)
     T = calibsim.board_poses(rig, CHESS, 1, rng)[0]
     img = calibsim.render_board(cam, CHESS, T, rng=rng)
     sizes = []
-    real_sb = cv2.findChessboardCornersSB
+    for name in ("findChessboardCorners", "findChessboardCornersSB"):
+        real = getattr(cv2, name)
 
-    def sb(grey, *a, **k):
-        sizes.append(grey.shape)
-        return real_sb(grey, *a, **k)
+        def spy(grey, *a, _real=real, _name=name, **k):
+            sizes.append((_name, grey.shape))
+            return (False, None) if _name == "findChessboardCorners" else _real(grey, *a, **k)
 
-    monkeypatch.setattr(cv2, "findChessboardCorners", lambda *a, **k: (False, None))
-    monkeypatch.setattr(cv2, "findChessboardCornersSB", sb)
+        monkeypatch.setattr(cv2, name, spy)
     det = cal.detect_board(img, CHESS, 0, 0)
-    assert det is not None and sizes[0] == (540, 960)
+    assert sizes == [("findChessboardCorners", (720, 1280)), ("findChessboardCornersSB", (720, 1280))]
     Tc = cam.T_cam_world @ T
     uv = project_cam(cam.K, cam.dist, CHESS.points()[det.ids] @ Tc[:3, :3].T + Tc[:3, 3])
     e = np.linalg.norm(det.uv - uv, axis=1)
