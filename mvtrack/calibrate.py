@@ -114,6 +114,9 @@ CORNER_WIN_MAX = 10
 #: distortion bends the grid by far less than this).
 CORNER_OUTLIER_PX = 1.0
 CORNER_NEIGHBOURS = 2.5
+#: ... and a view where more than this fraction of the corners would go is dropped whole (the
+#: detection is not to be trusted).
+CORNER_MAX_DROP = 0.25
 #: Gaussian smoothing (px) of the grey image before sub-pixel corner refinement.
 CORNER_SMOOTH_SIGMA = 0.8
 #: Convergence of least squares (relative).
@@ -386,7 +389,8 @@ def refine_corners(grey: np.ndarray, uv: np.ndarray, win: int) -> np.ndarray:
 
 
 def consistent_corners(board_xy: np.ndarray, uv: np.ndarray, square: float) -> np.ndarray:
-    """(N,) bool: the corners that agree with their neighbours (see :data:`CORNER_OUTLIER_PX`).
+    """(N,) bool: the corners that agree with their neighbours (see :data:`CORNER_OUTLIER_PX`); all
+    False when more than :data:`CORNER_MAX_DROP` of them do not.
 
     ``board_xy`` (N, 2) the corners on the board (m), ``uv`` (N, 2) in the image, ``square`` (m).
     """
@@ -395,7 +399,9 @@ def consistent_corners(board_xy: np.ndarray, uv: np.ndarray, square: float) -> n
     keep = np.ones(len(uv), bool)
     near = np.linalg.norm(board_xy[:, None] - board_xy[None], axis=2) <= CORNER_NEIGHBOURS * square
     np.fill_diagonal(near, False)
-    for _ in range(len(uv)):
+    for dropped in range(len(uv) + 1):
+        if dropped > CORNER_MAX_DROP * len(uv):
+            return np.zeros(len(uv), bool)
         err = np.zeros(len(uv))
         for i in np.flatnonzero(keep):
             nb = np.flatnonzero(near[i] & keep)
@@ -515,6 +521,8 @@ def detect_board(image: np.ndarray, target: ChessboardTarget | CharucoTarget,
             uv = _from_upscaled(uv, s).astype(float)
         ids = target.ids()
         ok = consistent_corners(target.points()[ids, :2], uv, target.square)
+        if not ok.any():
+            return None
         return Detection(camera, frame, ids[ok], uv[ok], view_sharpness(grey, uv), ambiguous)
     if detector is None:
         detector = make_charuco_detector(target)

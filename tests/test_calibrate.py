@@ -268,6 +268,9 @@ def test_consistent_corners_drops_what_the_neighbours_contradict():
     bad[36] += [0.0, -5.0]
     keep = cal.consistent_corners(board.points()[:, :2], bad, board.square)
     assert sorted(np.flatnonzero(~keep)) == [27, 36]
+    # a detection with most corners astray is not to be trusted at all
+    garbage = uv + rng.normal(0, 4.0, uv.shape)
+    assert not cal.consistent_corners(board.points()[:, :2], garbage, board.square).any()
 
 
 def test_small_oblique_chessboards_are_found_upscaled(monkeypatch):
