@@ -264,7 +264,7 @@ def clean_roi(raw: np.ndarray, options: SilhouetteOptions = SilhouetteOptions(),
     Kernel sizes and blob areas are those of the whole image. Returns (mask (H, W) bool,
     box (y0, y1, x0, x1) grown by ``margin`` or None when nothing is foreground).
     """
-    from .silhouette import _kernel
+    from .silhouette import _kernel, keep_blobs
 
     H, W = raw.shape
     pad = 8
@@ -280,11 +280,7 @@ def clean_roi(raw: np.ndarray, options: SilhouetteOptions = SilhouetteOptions(),
     kc = _kernel(options.close_px, H)
     if kc is not None:
         m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, kc)
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
-    if n > 1:
-        areas = stats[1:, cv2.CC_STAT_AREA]
-        keep = np.concatenate([[False], areas >= max(options.min_blob_frac * H * W, options.min_blob_rel * areas.max())])
-        m = keep[lab].astype(np.uint8)
+    m = keep_blobs(m, options, H, W)
     inv = (1 - m).astype(np.uint8)
     n, lab, stats, _ = cv2.connectedComponentsWithStats(inv, connectivity=4)
     if n > 1:

@@ -279,6 +279,40 @@ def _kernel(px: int, height: int) -> np.ndarray | None:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
 
 
+#: A blob that the size rules (min_blob_frac) drop is kept when it lies within this distance (px at 240
+#: lines) of a blob they keep, and is at least BLOB_NEAR_MIN_REL of the largest: a foot or hand that the
+#: decision cut off from its limb by a row is part of the subject (measured: a small subject in MJPG
+#: 320x240 views, 1037 model pixels, lost a 47-pixel foot, 6 % of its largest blob, one row below its
+#: shin to the 61-pixel minimum; tracked from the true pose: 21.5 mm, 22 of 60 frames degraded, against
+#: 11.5 mm, all ok, with such blobs kept). The 28 harness runs (default body): 302.5 -> 306.5 mm, 20
+#: runs unchanged, the cartwheel with the clip 6.4 -> 5.8, seven others 0.1-1.7 mm worse. With
+#: min_blob_rel (2 %) instead of 4 %, compression blobs beside the default body's silhouettes came back
+#: too: 302.5 -> 351.0 mm.
+BLOB_NEAR_PX = 3
+BLOB_NEAR_MIN_REL = 0.04
+
+
+def keep_blobs(m: np.ndarray, options: SilhouetteOptions, H: int, W: int) -> np.ndarray:
+    """(h, w) uint8 0/1 mask -> the same with the blobs the size rules drop removed (see
+    :data:`BLOB_NEAR_PX`); ``H``, ``W``: the whole image's size, which the rules refer to (``m`` may
+    be a crop of it)."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    if n <= 1:
+        return m
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    rel = options.min_blob_rel * areas.max()
+    big = areas >= max(options.min_blob_frac * H * W, rel)
+    keep = np.concatenate([[False], big])
+    small = ~big & (areas >= max(rel, BLOB_NEAR_MIN_REL * areas.max()))
+    if small.any() and big.any():
+        r = max(1, int(round(BLOB_NEAR_PX * H / REFERENCE_HEIGHT)))
+        near = cv2.dilate(keep[lab].astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2))
+        touched = np.zeros(n, bool)
+        touched[np.unique(lab[near > 0])] = True
+        keep |= np.concatenate([[False], small]) & touched
+    return keep[lab].astype(np.uint8)
+
+
 def clean_mask(mask: np.ndarray, options: SilhouetteOptions = SilhouetteOptions()) -> np.ndarray:
     """Morphology on a raw mask: open, close, drop small blobs, fill small holes."""
     m = np.asarray(mask, np.uint8)
@@ -289,12 +323,7 @@ def clean_mask(mask: np.ndarray, options: SilhouetteOptions = SilhouetteOptions(
     kc = _kernel(options.close_px, H)
     if kc is not None:
         m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, kc)
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
-    if n > 1:
-        areas = stats[1:, cv2.CC_STAT_AREA]
-        keep_min = max(options.min_blob_frac * H * W, options.min_blob_rel * areas.max())
-        keep = np.concatenate([[False], areas >= keep_min])
-        m = keep[lab].astype(np.uint8)
+    m = keep_blobs(m, options, H, W)
     # holes: background components that do not touch the border
     inv = (1 - m).astype(np.uint8)
     n, lab, stats, _ = cv2.connectedComponentsWithStats(inv, connectivity=4)

@@ -236,3 +236,23 @@ def test_global_gain_is_the_background_s_not_the_subject_s(rng):
     frame = frame_with(bg, big, (250, 250, 250), rng, 2.0)
     assert global_gain(frame, bg) is None
     np.testing.assert_allclose(global_gain(np.clip(frame * 1.1, 0, 255), bg), 1.1, rtol=0.01)
+
+
+def test_a_small_blob_next_to_the_subject_is_kept_a_far_one_is_not():
+    """320x240: a body of 720 px, a 48-px foot one row below it (under the 61-px minimum blob) and
+    an equal blob far away: the foot stays, the far blob and a 6-px speck next to the body go; the
+    tracker's clean-up in the subject's box gives the same mask."""
+    from mvtrack.anchors import clean_roi
+
+    raw = np.zeros((240, 320), np.uint8)
+    raw[85:161, 150:160] = 1          # body: 76 x 10 = 760 px (minus nothing)
+    raw[162:168, 153:161] = 1         # foot: 6 x 8 = 48 px, one empty row below the body
+    raw[20:26, 20:28] = 1             # the same blob far off
+    raw[120:122, 163:166] = 1         # a 6-px speck 3 px beside the body
+    opts = SilhouetteOptions()
+    assert 48 < opts.min_blob_frac * 240 * 320
+    m = clean_mask(raw, opts)
+    assert m[162:168, 153:161].all(), "the foot"
+    assert not m[20:26, 20:28].any(), "the far blob"
+    assert not m[120:122, 163:166].any(), "the speck (under the relative minimum)"
+    np.testing.assert_array_equal(clean_roi(raw, opts)[0], m)
