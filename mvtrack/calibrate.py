@@ -74,8 +74,8 @@ MIN_CHARUCO_CORNERS = 8
 #: Boards in views narrower than this (px) are searched upscaled as well, and the corners of a board
 #: found there refined there (measured, 19 such views of a 9x6 chessboard with 3-7 px squares in
 #: 320x240 views: reprojection RMS against the true camera 0.21 px refined at the views' size, 0.14
-#: upscaled; 0.81 -> 0.16 px for a board on the floor). ChArUco views: by the integer factor that makes them at least this
-#: wide, and the search that finds more board corners counts: ArUco's marker candidates need a few
+#: upscaled; 0.81 -> 0.16 px for a board on the floor). ChArUco views: by the integer factor that
+#: makes them at least this wide, and the search that finds more board corners counts: ArUco's marker candidates need a few
 #: pixels per marker cell (measured on the simulator's former 150 mm board in 320x240 views of a 4 m
 #: ring, 40 frames of 4 views: views with the board found, 8 corners or more, each next to found
 #: markers, 0 at the views' size, 20 at 2x, 31 at 3x, 35 at 4x).
@@ -866,17 +866,25 @@ def select_distortion(rig: Rig, views: list[Detection], target: Target, min_view
             vs = [d for d in views if d.camera == c]
             if len(vs) < min_views:
                 continue
-            _, _, _, errs = calibrate_intrinsics(cam, vs, target, model)
+            try:
+                _, _, _, errs = calibrate_intrinsics(cam, vs, target, model)
+            except CalibrationError:   # this model does not fit this camera's views: not a candidate
+                rss = np.inf
+                break
             counts = np.array([len(d.ids) for d in vs])
             rss += float(np.sum(counts * errs**2))   # errs: per-view RMS over the view's points
             n += 2 * int(counts.sum())
             k += 4 + len(DISTORTION_MODELS[model])
-        if n == 0:
+        if not np.isfinite(rss):
+            continue
+        if n == 0:   # no camera has enough views: the caller's own check reports it
             return AUTO_DISTORTION[-1]
         bic = n * np.log(max(rss, 1e-300) / n) + k * np.log(n)
         scores.append(f"{model} {bic:.1f}")
         if best is None or bic < best[0]:
             best = (bic, model)
+    if best is None:
+        return AUTO_DISTORTION[-1]   # the caller's own fit reports why
     log.info("distortion model %s (BIC: %s)", best[1], ", ".join(scores))
     return best[1]
 
