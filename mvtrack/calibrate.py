@@ -501,7 +501,9 @@ def detect_board(image: np.ndarray, target: ChessboardTarget | CharucoTarget,
     if isinstance(target, ChessboardTarget):
         corners = _find_chessboard(grey, target, sector_based, diagnostics)
         img, s = grey, 1   # the image the corners are refined in, its scale
-        if corners is None and upscaled and grey.shape[1] < BOARD_UPSCALE_WIDTH:
+        # (not where the upscaled view would be reduced again for the detectors: the same search twice)
+        if corners is None and upscaled and grey.shape[1] < BOARD_UPSCALE_WIDTH \
+                and grey.shape[1] * CHESSBOARD_UPSCALE <= DETECT_MAX_WIDTH:
             big = cv2.resize(grey, None, fx=CHESSBOARD_UPSCALE, fy=CHESSBOARD_UPSCALE, interpolation=cv2.INTER_CUBIC)
             corners = _find_chessboard(big, target, sector_based, None)
             if diagnostics is not None:
