@@ -129,29 +129,50 @@ EDGE_HUBER_PX = 1.0
 # foreground silhouettes, fast
 
 
+@njit(cache=True, fastmath=True, nogil=True, inline="always")
+def _pixel_score(i0, i1, i2, mean, bb, bnorm, v, u, shadow_min):
+    """Distortion (grey levels) of the colour (i0, i1, i2) against the background at (v, u)."""
+    b0 = mean[v, u, 0]
+    b1 = mean[v, u, 1]
+    b2 = mean[v, u, 2]
+    alpha = (i0 * b0 + i1 * b1 + i2 * b2) / bb[v, u]
+    d0 = i0 - alpha * b0
+    d1 = i1 - alpha * b1
+    d2 = i2 - alpha * b2
+    cd = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    db = (alpha - 1.0) * bnorm[v, u]
+    s = cd if cd > db else db
+    if alpha < shadow_min and -db > s:
+        s = -db
+    return s
+
+
 @njit(cache=True, fastmath=True, nogil=True)
-def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, out):
+def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, shift, out):
     """Foreground score per pixel, > 1 is foreground (the colour model of
-    :func:`mvtrack.silhouette.distortion_score` before its median)."""
+    :func:`mvtrack.silhouette.distortion_score` before its median; with ``shift`` > 0 the smallest
+    score against the background at the pixel and its 4 neighbours ``shift`` away, clamped at the
+    border, computed only where the pixel's own score is foreground)."""
     H, W = out.shape
     for v in range(H):
         for u in range(W):
             i0 = np.float32(view[v, u, 0])
             i1 = np.float32(view[v, u, 1])
             i2 = np.float32(view[v, u, 2])
-            b0 = mean[v, u, 0]
-            b1 = mean[v, u, 1]
-            b2 = mean[v, u, 2]
-            alpha = (i0 * b0 + i1 * b1 + i2 * b2) / bb[v, u]
-            d0 = i0 - alpha * b0
-            d1 = i1 - alpha * b1
-            d2 = i2 - alpha * b2
-            cd = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            db = (alpha - 1.0) * bnorm[v, u]
-            s = cd if cd > db else db
-            if alpha < shadow_min and -db > s:
-                s = -db
-            out[v, u] = s / thr[v, u]
+            s = _pixel_score(i0, i1, i2, mean, bb, bnorm, v, u, shadow_min)
+            t = thr[v, u]
+            if shift > 0 and s > t:
+                for k in range(4):
+                    vv = v + (shift if k == 0 else (-shift if k == 1 else 0))
+                    uu = u + (shift if k == 2 else (-shift if k == 3 else 0))
+                    vv = min(max(vv, 0), H - 1)
+                    uu = min(max(uu, 0), W - 1)
+                    s2 = _pixel_score(i0, i1, i2, mean, bb, bnorm, vv, uu, shadow_min)
+                    if s2 < s:
+                        s = s2
+                    if s <= t:
+                        break
+            out[v, u] = s / t
 
 
 @njit(cache=True, nogil=True)
@@ -225,7 +246,7 @@ class ForegroundModel:
             thr = np.full(self.shape, max(opt.threshold * s, opt.min_difference), np.float32)
         score = np.empty(self.shape, np.float32)
         _score_kernel(np.ascontiguousarray(view), mean, bb, bnorm, thr,
-                      np.float32(opt.shadow_min_brightness), score)
+                      np.float32(opt.shadow_min_brightness), int(opt.shift_px), score)
         if opt.median_px >= 3:
             score = cv2.medianBlur(score, 3 if opt.median_px < 5 else 5)
         return suppress_halo(score, opt).view(np.uint8)

@@ -257,6 +257,22 @@ def load_recording(folder: str, max_frames: int | None = None) -> Recording:
     return Recording(folder, rig, body, frames, truth, init.T_array(body), lossless=lossless)
 
 
+def start_at(rec: Recording, start: int) -> Recording:
+    """The recording from frame ``start`` on, its first pose the truth's there (another run of the
+    same recording: a tracker that forks on a pixel is judged on several).
+
+    Raises:
+        ValueError: ``start`` outside ``[0, len(rec.frames))``.
+    """
+    if not 0 <= start < len(rec.frames):
+        raise ValueError(f"start frame {start} outside the recording's {len(rec.frames)} frames")
+    if start == 0:
+        return rec
+    return replace(rec, frames=rec.frames[start:], truth=rec.truth[start:],
+                   init_T=rec.truth[start].T_array(rec.body), first_frame=rec.first_frame + start,
+                   backgrounds=rec.backgrounds)
+
+
 def backgrounds(rec: Recording, kind: str = "clip"):
     """Per camera background model: ``clip`` (background.avi) or ``median`` (the video's temporal median)."""
     from .anchors import backgrounds_from_video
@@ -469,6 +485,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=None, help="track at most this many frames of each")
     ap.add_argument("--codec", default=None, help="simulate the recordings with this codec instead (mjpg, mp4v, "
                     "...: lossy video; h264 through an external ffmpeg, see TRANSCODED; named <scenario>_<codec>)")
+    ap.add_argument("--starts", default="0", help="comma-separated start frames: each recording is also tracked "
+                    "from these frames on, from its true pose there (rows named <scenario>@<start>)")
     ap.add_argument("--json", default=None, help="also write the summaries as JSON here")
     ap.add_argument("--curves", default=None, help="also write the per-frame errors (.npz) here")
     ap.add_argument("--replot", default=None, help="only re-plot the curves of earlier --curves files (comma-"
@@ -489,17 +507,21 @@ def main(argv=None) -> int:
     else:   # an option that is off is measured when asked for
         cfgs.pop(NO_CLIP_HOLES)
     panels, rows = [], []
+    starts = [int(x) for x in args.starts.split(",")]
     for sc in chosen:
         folder = ensure_recording(sc, args.data)
-        rec = load_recording(folder, args.frames)
-        runs = []
-        for name, opt in cfgs.items():
-            r = run(rec, opt, name, background=background_of(name))
-            s = _summary(r)
-            log.info("%s / %s: %s", sc.name, name, s)
-            runs.append(r)
-            rows.append((sc.name, name, s))
-        panels.append((f"{sc.name}: {sc.motion} at {sc.fps:g} frames/s, 4 views 320x240", runs))
+        full = load_recording(folder, args.frames)
+        for start in starts:
+            rec = start_at(full, start)
+            label = sc.name if start == 0 else f"{sc.name}@{start}"
+            runs = []
+            for name, opt in cfgs.items():
+                r = run(rec, opt, name, background=background_of(name))
+                s = _summary(r)
+                log.info("%s / %s: %s", label, name, s)
+                runs.append(r)
+                rows.append((label, name, s))
+            panels.append((f"{label}: {sc.motion} at {sc.fps:g} frames/s, 4 views 320x240", runs))
     plot(panels, args.out, PLOT_TITLE)
     if args.curves:
         _save_curves(panels, args.curves)

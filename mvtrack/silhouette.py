@@ -56,6 +56,13 @@ class SilhouetteOptions:
             exposure, gain or white balance, a light turned up) is compared with
             the background times those gains, see :func:`global_gain` (``inf`` =
             off).
+        shift_px: misregistration tolerance: a pixel is foreground only when it
+            differs from the background at itself and at the 4 pixels this far
+            to its left, right, top and bottom (the smallest of the 5 scores):
+            on a background's sharp edges a compressed frame's ringing, a clip
+            encoded apart from the video, or a camera's vibration put a
+            background colour a pixel away from where the model has it
+            (0 = off).
     """
 
     threshold: float = 3.0
@@ -69,6 +76,12 @@ class SilhouetteOptions:
     min_blob_rel: float = 0.02
     hole_frac: float = 0.0006
     gain_tolerance: float = 0.03
+    #: Measured (masks of harness recordings with their clip backgrounds, 17 frames x 4 views each,
+    #: against the true silhouettes; IoU with 0 -> 1 px): H.264 spin at 120 fps 0.868 -> 0.901 (extra
+    #: pixels 10.5 -> 5.4 % of the subject's: the floor tiles' edges, whose ringing differs between
+    #: the clip and the video), H.264 punch 0.894 -> 0.901, FFV1 spin and punch 0.962 -> 0.961 and
+    #: 0.966 -> 0.966.
+    shift_px: int = 1
 
 
 #: Image height the kernel sizes in :class:`SilhouetteOptions` refer to.
@@ -216,13 +229,25 @@ def global_gain(frame: np.ndarray, bg: np.ndarray, tolerance: float = Silhouette
     return g if np.all(g > 0) and float(np.abs(g - 1.0).max()) > tolerance else None
 
 
+def _colour_score(alpha: np.ndarray, cd: np.ndarray, mean: np.ndarray, shadow_min: float) -> np.ndarray:
+    """(H, W) float32 distortion in grey levels (before the threshold): the largest of the
+    chromaticity distortion ``cd``, the brightening, and below ``shadow_min`` the darkening."""
+    bnorm = np.linalg.norm(np.asarray(mean, np.float32), axis=2)
+    dbright = (alpha - 1.0) * bnorm  # grey levels along the background colour
+    score = np.maximum(cd, dbright)
+    dark = np.where(alpha < shadow_min, -dbright, 0.0)
+    return np.maximum(score, dark).astype(np.float32)
+
+
 def distortion_score(frame: np.ndarray, background: Background,
                      options: SilhouetteOptions = SilhouetteOptions()) -> np.ndarray:
     """Per-pixel foreground score: (H, W) float32, > 1 means foreground.
 
     The largest of the chromaticity distortion, the brightening, and (below
-    the shadow brightness) the darkening, each divided by its threshold; then
-    a 3x3 median, which removes isolated noise without moving boundaries.
+    the shadow brightness) the darkening, each divided by its threshold (the
+    smallest of that against the background at the pixel and at its 4
+    neighbours ``shift_px`` away, see :class:`SilhouetteOptions`); then a 3x3
+    median, which removes isolated noise without moving boundaries.
     The background is taken times the frame's :func:`global_gain` (when there is one).
     """
     if frame.shape[:2] != background.shape:
@@ -237,11 +262,16 @@ def distortion_score(frame: np.ndarray, background: Background,
         # the frame's noise and the (median) background's
         sigma = np.maximum(background.sigma, MIN_NOISE)
     thr = np.maximum(options.threshold * sigma, options.min_difference).astype(np.float32)
-    bnorm = np.linalg.norm(np.asarray(mean, np.float32), axis=2)
-    dbright = (alpha - 1.0) * bnorm  # grey levels along the background colour
-    score = np.maximum(cd, dbright)
-    dark = np.where(alpha < options.shadow_min_brightness, -dbright, 0.0)
-    score = (np.maximum(score, dark) / thr).astype(np.float32)
+    score = _colour_score(alpha, cd, mean, options.shadow_min_brightness)
+    d = int(options.shift_px)
+    if d > 0:
+        H, W = score.shape
+        pad = np.pad(np.asarray(mean, np.float32), ((d, d), (d, d), (0, 0)), mode="edge")
+        for dy, dx in ((0, -d), (0, d), (-d, 0), (d, 0)):
+            shifted = pad[d + dy:d + dy + H, d + dx:d + dx + W]
+            a_s, cd_s = colour_distortion(frame, shifted)
+            score = np.minimum(score, _colour_score(a_s, cd_s, shifted, options.shadow_min_brightness))
+    score = (score / thr).astype(np.float32)
     if options.median_px >= 3:
         score = cv2.medianBlur(score, 3 if options.median_px < 5 else 5)
     return score

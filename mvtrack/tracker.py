@@ -156,8 +156,10 @@ class TrackOptions:
             average flow point of the same iteration.
         lossy_video: the video is lossy (the default: real video is compressed): the foreground
             masks of its colour views drop the halo that subsampled chroma and ringing leave beside
-            the subject's outline (:func:`mvtrack.silhouette.suppress_halo`); on lossless or grey
-            video that step only thins motion-blurred limbs and texture next to strong contrast.
+            the subject's outline (:func:`mvtrack.silhouette.suppress_halo`) and tolerate the
+            ringing of the background's sharp edges a pixel away from where its model has it
+            (:attr:`mvtrack.silhouette.SilhouetteOptions.shift_px`); on lossless or grey video
+            both only thin motion-blurred limbs and texture next to strong contrast.
             ``mvtrack track`` sets it from the video's codec
             (:attr:`mvtrack.video.VideoSource.lossless`).
         fill_holes: learn the background behind the subject where it leaves a background hole
@@ -404,10 +406,12 @@ class Tracker:
             from .anchors import Anchors, CachedRenderer, foreground_models
             from .silhouette import SilhouetteOptions
 
-            # the halo of lossy colour video (a grey view has no chroma to bleed)
+            # the halo of lossy colour video (a grey view has no chroma to bleed), and its ringing on the
+            # background's edges (lossless video: both off, see SilhouetteOptions.shift_px)
             fg = None if backgrounds is None else foreground_models(
                 backgrounds, self.undistort, [SilhouetteOptions() if options.lossy_video and _has_colour(b)
-                                              else SilhouetteOptions(edge_fraction=0.0) for b in backgrounds])
+                                              else SilhouetteOptions(edge_fraction=0.0, shift_px=0)
+                                              for b in backgrounds])
             self.renderer = CachedRenderer(self.renderer)  # renders at one pose are shared by the terms
             self.anchors = Anchors(self.cameras, self.levels, len(body.parts), self.cols.active,
                                    options.silhouette_weight if options.silhouette else 0.0,

@@ -3,6 +3,8 @@ and the silhouette term alone pulling a displaced pose back onto a known silhoue
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from conftest import fd_jacobian as _fd_jacobian
@@ -236,15 +238,50 @@ def test_fast_foreground_drops_the_halo_of_lossy_video(rng):
     bgc = model.mean[ring]
     view = view.copy()
     view[ring] = np.clip(bgc + 0.2 * (np.array([40, 160, 90], np.float32) - bgc), 0, 255).astype(np.uint8)
-    fm = A.ForegroundModel(model)
+    # the halo rule alone: this background is white noise, every pixel an edge, where the
+    # misregistration tolerance (shift_px) takes the closest of 5 unrelated colours
+    opt = SilhouetteOptions(shift_px=0)
+    fm = A.ForegroundModel(model, opt)
     raw = fm.raw(view).astype(bool)
-    ref = raw_foreground(view, model)
+    ref = raw_foreground(view, model, opt)
     assert np.array_equal(raw, ref)
-    no_halo = A.ForegroundModel(model, SilhouetteOptions(edge_fraction=0.0)).raw(view).astype(bool)
+    no_halo = A.ForegroundModel(model, replace(opt, edge_fraction=0.0)).raw(view).astype(bool)
     assert np.count_nonzero(no_halo & ring) > 0.5 * ring.sum()     # the halo is strong enough to count
     assert np.count_nonzero(raw & ring) < 0.2 * ring.sum()         # ... and suppressed
     assert iou(fm.mask(view), truth) > 0.95
 
+
+def test_foreground_tolerates_a_background_one_pixel_off(rng):
+    """Sharp background edges a pixel or two away from where the model has them (ringing of a clip
+    encoded apart from the video, a camera's vibration) are not foreground with ``shift_px = 1``
+    (the default), in the fast path as in the reference: of a 2 px band the tolerance leaves a 1 px
+    line, which the score's 3x3 median removes. Without it they are. The subject stays whole."""
+    H, W = 240, 320
+    uu, vv = np.meshgrid(np.arange(W), np.arange(H))
+    tiles = ((uu // 16 + vv // 16) % 2).astype(np.float32)            # a chequered floor, sharp edges
+    bg = np.stack([60 + 120 * tiles, 50 + 100 * tiles, 140 - 60 * tiles], 2).astype(np.float32)
+    frames = [np.clip(bg + rng.normal(0, 2, bg.shape), 0, 255).astype(np.uint8) for _ in range(9)]
+    from mvtrack.silhouette import background_from_frames
+
+    model = background_from_frames(frames)
+    moved = np.roll(bg, 2, axis=1)                                  # the scene two pixels to the right
+    view = np.clip(moved + rng.normal(0, 2, bg.shape), 0, 255).astype(np.uint8)
+    body = ((uu - 160) / 25.0) ** 2 + ((vv - 120) / 80.0) ** 2 < 1
+    view[body] = (40, 200, 90)
+    edges = (np.roll(tiles, 2, axis=1) != tiles) & ~body
+    edges[:, :2] = False                                            # np.roll's wrap-around
+    for shift in (0, 1):
+        opt = SilhouetteOptions(shift_px=shift)
+        fast = A.ForegroundModel(model, opt)
+        raw = fast.raw(view).astype(bool)
+        assert np.array_equal(raw, raw_foreground(view, model, opt))
+        assert np.array_equal(fast.mask(view), foreground_mask(view, model, opt))
+        if shift == 0:
+            assert np.count_nonzero(raw & edges) > 0.5 * edges.sum()
+        else:
+            assert np.count_nonzero(raw & edges) < 0.01 * edges.sum()
+            assert iou(fast.mask(view), body) > 0.97
+    assert SilhouetteOptions().shift_px == 1
 
 
 def test_distance_field_pyramid(rng):

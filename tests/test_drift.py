@@ -127,6 +127,17 @@ def test_harness_curves_merge_by_recording(tmp_path):
     assert H.background_of(H.NO_CLIP) == "median" and H.background_of("defaults") == "clip"
 
 
+def test_harness_start_at_cuts_the_recording_at_its_true_pose(rec):
+    """``--starts``: the same recording tracked from a later frame, from the truth's pose there."""
+    cut = H.start_at(rec, 5)
+    assert len(cut.frames) == len(rec.frames) - 5 and cut.frames[0] is rec.frames[5]
+    assert cut.truth[0] is rec.truth[5] and cut.first_frame == rec.first_frame + 5
+    np.testing.assert_array_equal(cut.init_T, rec.truth[5].T_array(rec.body))
+    assert H.start_at(rec, 0) is rec
+    with pytest.raises(ValueError, match=f"start frame {FRAMES} outside the recording's {FRAMES} frames"):
+        H.start_at(rec, FRAMES)
+
+
 def test_harness_scenario_selection_and_codec_variants():
     names = [s.name for s in H.select_scenarios("fast")]
     assert names == [s.name for s in H.FAST]
