@@ -235,7 +235,9 @@ class KeyFrames:
                                                 max(IOU_HISTORY, int(round(LONG_MEMORY_S * self.fps)))))
         #: views whose background model does not explain the first frame (None: not checked yet)
         self.bad_views: set | None = None
-        self.last_ok: Pose | None = None   # the last frame written ok (a recovery's second start)
+        #: the last frame written ok and not degraded (a recovery's second start; measured: on 56 harness
+        #: runs the frames over 100 mm 118 -> 35, docs/robustness.md, Session 12)
+        self.last_ok: Pose | None = None
         #: per view (H, W) bool background holes, or None (see :meth:`find_holes`)
         self.holes: list | None = None
         self._dropped: set = set()   # views whose holes were dropped (their silhouettes are not used)
@@ -696,8 +698,8 @@ class KeyFrames:
         res.flags = sorted(flags)
         # the status as the loop writes it (after a loss, ok without a re-fit is still lost)
         written = STATUS_LOST if (lost and res.status == STATUS_OK and "recovered" not in flags) else res.status
-        if written == STATUS_OK:
-            self.last_ok = pose
+        if written == STATUS_OK and FLAG_MISMATCH not in flags and "silhouette_degraded" not in flags:
+            self.last_ok = pose   # trusted: a frame the silhouettes call degraded is no second start
         self._remember(written, frozenset(flags), dict(res.terms))
         self._drop_lost_views(frame)
         return pose, res

@@ -202,3 +202,26 @@ def test_a_lost_frame_is_recovered_by_a_refit_that_reaches_the_recovery_bound(mo
     pol, tracked, refitted = _decision_policy(monkeypatch, bound + 0.001, bound + 0.002)
     pose, res = pol.check(100, tracked, tracked, _frame_result(STATUS_LOST), lost=True)
     assert res.status == STATUS_OK and "recovered" in res.flags
+
+
+def test_a_lost_frame_is_refitted_from_the_last_trusted_frame_not_a_degraded_one(monkeypatch):
+    """The second start of a lost frame's re-fit is the last frame written ok that the silhouettes did
+    not call degraded: a degraded frame whose re-fit was kept leaves it as it was, a trusted one sets it,
+    and a lost frame whose first re-fit fails is re-fitted from it."""
+    before = 0.92 - kf.IOU_DROP - 0.01          # degraded, above the recovery bound
+    pol, tracked, refitted = _decision_policy(monkeypatch, before, before + 0.002)
+    pose, res = pol.check(100, tracked, tracked, _frame_result(), lost=False)
+    assert res.terms["refit"] == "kept" and "silhouette_degraded" in res.flags
+    assert pol.last_ok is None
+    pol, tracked, refitted = _decision_policy(monkeypatch, 0.92, 0.92)
+    pose, res = pol.check(100, tracked, tracked, _frame_result(), lost=False)
+    assert "refit" not in res.terms and pol.last_ok is tracked
+    # a lost frame: the first re-fit (from the tracked pose) fails, the second starts at last_ok
+    starts = []
+    bound = 0.92 - kf.IOU_ACCEPT_DROP
+    monkeypatch.setattr(pol, "ious", lambda pose, masks: np.full(4, bound - 0.1))
+    monkeypatch.setattr(pol, "_refit", lambda pose, masks, strong=False, search=False:
+                        (starts.append(pose), (refitted, np.full(4, bound - 0.05)))[1])
+    lost_pose = refitted
+    pose, res = pol.check(101, tracked, lost_pose, _frame_result(STATUS_LOST), lost=True)
+    assert starts == [lost_pose, tracked]
