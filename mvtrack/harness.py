@@ -239,6 +239,7 @@ class Recording:
     backgrounds: dict = field(default_factory=dict)
     first_frame: int = 0      # frame index of frames[0] (the truth's numbering)
     lossless: bool = True     # the video's codec (mvtrack track sets TrackOptions.lossy_video from it)
+    intra_only: bool = True   # ... and TrackOptions.inter_frame_video
 
 
 def load_recording(folder: str, max_frames: int | None = None) -> Recording:
@@ -250,11 +251,12 @@ def load_recording(folder: str, max_frames: int | None = None) -> Recording:
     rig = load_rig(os.path.join(folder, "rig.yaml"))
     body = load_body(os.path.join(folder, "body.yaml"))
     with open_video(rig, [recording_video(folder)], max_frames=max_frames) as src:
-        lossless = src.lossless
+        lossless, intra_only = src.lossless, src.intra_only
         frames = list(src)
     truth = list(PoseReader(os.path.join(folder, "truth.jsonl")))[: len(frames)]
     init = next(iter(PoseReader(os.path.join(folder, "init.jsonl"))))
-    return Recording(folder, rig, body, frames, truth, init.T_array(body), lossless=lossless)
+    return Recording(folder, rig, body, frames, truth, init.T_array(body), lossless=lossless,
+                     intra_only=intra_only)
 
 
 def start_at(rec: Recording, start: int) -> Recording:
@@ -328,7 +330,7 @@ def run(rec: Recording, options, name: str = "", background: str = "clip", frame
     from .tracker import track
 
     vid = rec.frames if frames is None else rec.frames[:frames]
-    options = replace(options, lossy_video=not rec.lossless)   # as mvtrack track does
+    options = replace(options, lossy_video=not rec.lossless, inter_frame_video=not rec.intra_only)  # as track
     bgs = backgrounds(rec, background) if (options.silhouette or options.refit) else None
     sink = _ListSink()
     # as mvtrack track: the background models are checked against the first frame and its given pose

@@ -157,11 +157,18 @@ class TrackOptions:
         lossy_video: the video is lossy (the default: real video is compressed): the foreground
             masks of its colour views drop the halo that subsampled chroma and ringing leave beside
             the subject's outline (:func:`mvtrack.silhouette.suppress_halo`) and tolerate the
-            ringing of the background's sharp edges a pixel away from where its model has it
-            (:attr:`mvtrack.silhouette.SilhouetteOptions.shift_px`); on lossless or grey video
-            both only thin motion-blurred limbs and texture next to strong contrast.
+            ringing of the background's sharp edges a pixel away from where its model has it (with
+            ``inter_frame_video``); on lossless or grey video both only thin motion-blurred limbs
+            and texture next to strong contrast.
             ``mvtrack track`` sets it from the video's codec
             (:attr:`mvtrack.video.VideoSource.lossless`).
+        inter_frame_video: the lossy video is coded with inter-frame prediction (the default: H.264,
+            MPEG-4 part 2, as most real video is), so a static background's sharp edges ring
+            differently from frame to frame and from a clip encoded apart: its colour views' masks
+            tolerate a background one pixel off (:attr:`mvtrack.silhouette.SilhouetteOptions.shift_px`).
+            Motion JPEG repeats a static background's artefacts; there the tolerance measured worse
+            (docs/robustness.md, Session 12). ``mvtrack track`` sets it from the video's codec
+            (:attr:`mvtrack.video.VideoSource.intra_only`).
         fill_holes: learn the background behind the subject where it leaves a background hole
             (:mod:`mvtrack.holefill`; on by default since session 8: without a background clip it
             lowered the harness recordings' errors and took the 3000-frame sequence from 33.8 to
@@ -195,6 +202,7 @@ class TrackOptions:
     edges: bool = False
     edge_weight: float = 1.0
     lossy_video: bool = True
+    inter_frame_video: bool = True
     fill_holes: bool = True
 
     def __post_init__(self):
@@ -406,10 +414,11 @@ class Tracker:
             from .anchors import Anchors, CachedRenderer, foreground_models
             from .silhouette import SilhouetteOptions
 
-            # the halo of lossy colour video (a grey view has no chroma to bleed), and its ringing on the
-            # background's edges (lossless video: both off, see SilhouetteOptions.shift_px)
+            # the halo of lossy colour video (a grey view has no chroma to bleed), and the ringing of
+            # inter-frame codecs on the background's edges (SilhouetteOptions.shift_px)
+            lossy = SilhouetteOptions(shift_px=SilhouetteOptions.shift_px if options.inter_frame_video else 0)
             fg = None if backgrounds is None else foreground_models(
-                backgrounds, self.undistort, [SilhouetteOptions() if options.lossy_video and _has_colour(b)
+                backgrounds, self.undistort, [lossy if options.lossy_video and _has_colour(b)
                                               else SilhouetteOptions(edge_fraction=0.0, shift_px=0)
                                               for b in backgrounds])
             self.renderer = CachedRenderer(self.renderer)  # renders at one pose are shared by the terms

@@ -65,6 +65,10 @@ LOSSLESS_CODECS = ("ffv1", "hfyu", "mpng")
 #: frame, uncompressed. Anything else is taken as lossy (:attr:`VideoSource.lossless`).
 LOSSLESS_FOURCCS = ("ffv1", "hfyu", "ffvh", "mpng", "png", "png ", "rgba", "bgra", "bgr", "rgb", "raw",
                     "i420", "iyuv", "yv12", "y800", "dib")
+#: FourCCs of lossy video whose every frame is coded on its own (motion JPEG; image files):
+#: a static background's artefacts repeat from frame to frame. Any other lossy FourCC is taken as
+#: coded with inter-frame prediction (H.264, MPEG-4 part 2, ...; :attr:`VideoSource.intra_only`).
+INTRA_FOURCCS = ("mjpg", "mjpa", "mjpb", "jpeg", "avrn", "ljpg", "dmb1")
 DEFAULT_CODEC = "ffv1"
 #: Relative fps difference between a video and its rig that is logged.
 FPS_WARN_REL = 1e-3
@@ -306,6 +310,13 @@ class VideoSource:
     def lossless(self) -> bool:
         """Whether every file's codec is lossless (:data:`LOSSLESS_FOURCCS`); an unknown one counts as lossy."""
         return bool(self._inputs) and all(inp.fourcc.lower() in LOSSLESS_FOURCCS for inp in self._inputs)
+
+    @property
+    def intra_only(self) -> bool:
+        """Whether every file codes each frame on its own (lossless, or :data:`INTRA_FOURCCS`: motion
+        JPEG, image files); an unknown FourCC counts as inter-frame."""
+        return bool(self._inputs) and all(inp.fourcc.lower() in LOSSLESS_FOURCCS + INTRA_FOURCCS
+                                          for inp in self._inputs)
 
     def _expected_size(self, cam_index: int | None) -> tuple[int, int]:
         if cam_index is None:  # quad

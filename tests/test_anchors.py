@@ -389,6 +389,12 @@ def test_the_trackers_masks_drop_the_halo_on_lossy_video_only(body, rng):
         .edge_fraction == 0.0
     assert [f.options.edge_fraction for f in lossy.anchors.foreground] == [SilhouetteOptions().edge_fraction, 0.0]
     assert [f.options.edge_fraction for f in lossless.anchors.foreground] == [0.0, 0.0]
+    # the background one pixel off is tolerated on lossy colour video with inter-frame coding only
+    intra = Tracker(body, cams, TrackOptions(inter_frame_video=False), backgrounds=[bg, grey])
+    assert [f.options.shift_px for f in lossy.anchors.foreground] == [SilhouetteOptions().shift_px, 0] == [1, 0]
+    assert [f.options.shift_px for f in lossless.anchors.foreground] == [0, 0]
+    assert [f.options.shift_px for f in intra.anchors.foreground] == [0, 0]
+    assert [f.options.edge_fraction for f in intra.anchors.foreground] == [SilhouetteOptions().edge_fraction, 0.0]
     view = np.tile(colour.astype(np.uint8), (240, 320, 1))
     view[100:140, 100:200] = (20, 230, 40)
     subject = np.array([20, 230, 40], np.float32)

@@ -68,21 +68,27 @@ def test_quad_roundtrip_lossless(tmp_path, codec):
             np.testing.assert_array_equal(v, e)
 
 
-@pytest.mark.parametrize("codec,lossless", [(c, True) for c in LOSSLESS_CODECS] + [("mjpg", False), ("mp4v", False)])
-def test_the_source_says_whether_its_codec_is_lossless(tmp_path, codec, lossless):
-    """What the tracker's foreground masks go by (TrackOptions.lossy_video): lossless codecs
-    are named, anything else is lossy."""
+@pytest.mark.parametrize("codec,lossless,intra", [(c, True, True) for c in LOSSLESS_CODECS]
+                         + [("mjpg", False, True), ("mp4v", False, False)])
+def test_the_source_says_whether_its_codec_is_lossless(tmp_path, codec, lossless, intra):
+    """What the tracker's foreground masks go by (TrackOptions.lossy_video, inter_frame_video):
+    lossless codecs are named, anything else is lossy; motion JPEG codes each frame on its own,
+    MPEG-4 part 2 does not."""
     rig = make_rig()
     path = write_quad(str(tmp_path / ("quad.mp4" if codec == "mp4v" else "quad.avi")), rig, 3, codec=codec)
     with open_video(rig, path) as src:
         assert src.lossless is lossless, src._inputs[0].fourcc
-    # separate videos: lossless only when every file is
+        assert src.intra_only is intra, src._inputs[0].fourcc
+    # separate videos: lossless (intra only) only when every file is
     rig2 = make_rig(kind="separate")
     paths = [raw_video(tmp_path / f"c{i}.avi", TILE, 2, fourcc="FFV1" if i else "MJPG") for i in range(4)]
     with open_video(rig2, paths) as src:
-        assert not src.lossless
+        assert not src.lossless and src.intra_only
     with open_video(rig2, [paths[1]] * 4) as src:
-        assert src.lossless
+        assert src.lossless and src.intra_only
+    mp4 = write_quad(str(tmp_path / "inter.mp4"), rig, 2, codec="mp4v")
+    with open_video(rig, [mp4]) as src:
+        assert not src.intra_only
 
 
 def test_quad_tile_order_and_camera_order(tmp_path):

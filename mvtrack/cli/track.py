@@ -270,7 +270,7 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
                 template_views = next(iter(one))
         init_T, start = state.T, state.frame
     # the foreground masks of lossy video drop the halo beside the outline (TrackOptions.lossy_video)
-    opts = replace(opts, lossy_video=not video.lossless)
+    opts = replace(opts, lossy_video=not video.lossless, inter_frame_video=not video.intra_only)
     bar = None
     if progress_enabled():
         from tqdm import tqdm
