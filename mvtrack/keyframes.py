@@ -235,8 +235,9 @@ class KeyFrames:
                                                 max(IOU_HISTORY, int(round(LONG_MEMORY_S * self.fps)))))
         #: views whose background model does not explain the first frame (None: not checked yet)
         self.bad_views: set | None = None
-        #: the last frame written ok and not degraded (a recovery's second start; measured: on 56 harness
-        #: runs the frames over 100 mm 118 -> 35, docs/robustness.md, Session 12)
+        #: the last frame written ok and not degraded (a recovery's second start; measured on 56 harness
+        #: runs, the masks' one-pixel tolerance then on MJPG too: frames over 100 mm 118 -> 35, 4 runs
+        #: changed; docs/robustness.md, Session 12)
         self.last_ok: Pose | None = None
         #: per view (H, W) bool background holes, or None (see :meth:`find_holes`)
         self.holes: list | None = None
