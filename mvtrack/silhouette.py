@@ -62,7 +62,8 @@ class SilhouetteOptions:
             on a background's sharp edges a compressed frame's ringing, a clip
             encoded apart from the video, or a camera's vibration put a
             background colour a pixel away from where the model has it
-            (0 = off).
+            (0 = off; the tracker uses :data:`INTER_FRAME_SHIFT_PX` on video
+            with inter-frame coding).
     """
 
     threshold: float = 3.0
@@ -76,12 +77,17 @@ class SilhouetteOptions:
     min_blob_rel: float = 0.02
     hole_frac: float = 0.0006
     gain_tolerance: float = 0.03
-    #: Measured (masks of harness recordings with their clip backgrounds, 17 frames x 4 views each,
-    #: against the true silhouettes; IoU with 0 -> 1 px): H.264 spin at 120 fps 0.868 -> 0.901 (extra
-    #: pixels 10.5 -> 5.4 % of the subject's: the floor tiles' edges, whose ringing differs between
-    #: the clip and the video), H.264 punch 0.894 -> 0.901, FFV1 spin and punch 0.962 -> 0.961 and
-    #: 0.966 -> 0.966.
-    shift_px: int = 1
+    shift_px: int = 0
+
+
+#: :attr:`SilhouetteOptions.shift_px` of the tracker's masks of colour video with inter-frame coding
+#: (:attr:`mvtrack.tracker.TrackOptions.inter_frame_video`). Measured (masks of harness recordings
+#: with their clip backgrounds, 17 frames x 4 views each, against the true silhouettes; IoU with
+#: 0 -> 1 px): H.264 spin at 120 fps 0.868 -> 0.901 (extra pixels 10.5 -> 5.4 % of the subject's:
+#: the floor tiles' edges, whose ringing differs between the clip and the video), H.264 punch
+#: 0.894 -> 0.901; FFV1 spin and punch 0.962 -> 0.961 and 0.966 -> 0.966 and MJPG punch 0.923 ->
+#: 0.922, where tracking measured worse with it (docs/robustness.md, Session 12).
+INTER_FRAME_SHIFT_PX = 1
 
 
 #: Image height the kernel sizes in :class:`SilhouetteOptions` refer to.

@@ -165,7 +165,7 @@ class TrackOptions:
         inter_frame_video: the lossy video is coded with inter-frame prediction (the default: H.264,
             MPEG-4 part 2, as most real video is), so a static background's sharp edges ring
             differently from frame to frame and from a clip encoded apart: its colour views' masks
-            tolerate a background one pixel off (:attr:`mvtrack.silhouette.SilhouetteOptions.shift_px`).
+            tolerate a background one pixel off (:data:`mvtrack.silhouette.INTER_FRAME_SHIFT_PX`).
             Motion JPEG repeats a static background's artefacts; there the tolerance measured worse
             (docs/robustness.md, Session 12). ``mvtrack track`` sets it from the video's codec
             (:attr:`mvtrack.video.VideoSource.intra_only`).
@@ -412,14 +412,14 @@ class Tracker:
         self.anchors = None
         if options.silhouette or options.template or options.refit or options.edges:
             from .anchors import Anchors, CachedRenderer, foreground_models
-            from .silhouette import SilhouetteOptions
+            from .silhouette import INTER_FRAME_SHIFT_PX, SilhouetteOptions
 
             # the halo of lossy colour video (a grey view has no chroma to bleed), and the ringing of
             # inter-frame codecs on the background's edges (SilhouetteOptions.shift_px)
-            lossy = SilhouetteOptions(shift_px=SilhouetteOptions.shift_px if options.inter_frame_video else 0)
+            lossy = SilhouetteOptions(shift_px=INTER_FRAME_SHIFT_PX if options.inter_frame_video else 0)
             fg = None if backgrounds is None else foreground_models(
                 backgrounds, self.undistort, [lossy if options.lossy_video and _has_colour(b)
-                                              else SilhouetteOptions(edge_fraction=0.0, shift_px=0)
+                                              else SilhouetteOptions(edge_fraction=0.0)
                                               for b in backgrounds])
             self.renderer = CachedRenderer(self.renderer)  # renders at one pose are shared by the terms
             self.anchors = Anchors(self.cameras, self.levels, len(body.parts), self.cols.active,

@@ -14,8 +14,8 @@ from mvtrack import anchors as A
 from mvtrack import equations as eq
 from mvtrack.imageops import bilinear
 from mvtrack.kinematics import apply_increment, forward_kinematics, pose_from_world, rest_pose
-from mvtrack.silhouette import (Background, SilhouetteOptions, clean_mask, foreground_mask, iou, raw_foreground,
-                                signed_distance)
+from mvtrack.silhouette import (INTER_FRAME_SHIFT_PX, Background, SilhouetteOptions, clean_mask, foreground_mask, iou,
+                                raw_foreground, signed_distance)
 
 
 def _pose(body, rng, scale=0.2):
@@ -238,9 +238,9 @@ def test_fast_foreground_drops_the_halo_of_lossy_video(rng):
     bgc = model.mean[ring]
     view = view.copy()
     view[ring] = np.clip(bgc + 0.2 * (np.array([40, 160, 90], np.float32) - bgc), 0, 255).astype(np.uint8)
-    # the halo rule alone: this background is white noise, every pixel an edge, where the
-    # misregistration tolerance (shift_px) takes the closest of 5 unrelated colours
-    opt = SilhouetteOptions(shift_px=0)
+    # the halo rule alone (shift_px 0, the default): this background is white noise, every pixel
+    # an edge, where the misregistration tolerance would take the closest of 5 unrelated colours
+    opt = SilhouetteOptions()
     fm = A.ForegroundModel(model, opt)
     raw = fm.raw(view).astype(bool)
     ref = raw_foreground(view, model, opt)
@@ -254,8 +254,9 @@ def test_fast_foreground_drops_the_halo_of_lossy_video(rng):
 def test_foreground_tolerates_a_background_one_pixel_off(rng):
     """Sharp background edges a pixel or two away from where the model has them (ringing of a clip
     encoded apart from the video, a camera's vibration) are not foreground with ``shift_px = 1``
-    (the default), in the fast path as in the reference: of a 2 px band the tolerance leaves a 1 px
-    line, which the score's 3x3 median removes. Without it they are. The subject stays whole."""
+    (the tracker's on inter-frame video), in the fast path as in the reference: of a 2 px band the
+    tolerance leaves a 1 px line, which the score's 3x3 median removes. Without it (the default)
+    they are. The subject stays whole."""
     H, W = 240, 320
     uu, vv = np.meshgrid(np.arange(W), np.arange(H))
     tiles = ((uu // 16 + vv // 16) % 2).astype(np.float32)            # a chequered floor, sharp edges
@@ -281,7 +282,7 @@ def test_foreground_tolerates_a_background_one_pixel_off(rng):
         else:
             assert np.count_nonzero(raw & edges) < 0.01 * edges.sum()
             assert iou(fast.mask(view), body) > 0.97
-    assert SilhouetteOptions().shift_px == 1
+    assert SilhouetteOptions().shift_px == 0 and INTER_FRAME_SHIFT_PX == 1
 
 
 def test_distance_field_pyramid(rng):
@@ -391,7 +392,7 @@ def test_the_trackers_masks_drop_the_halo_on_lossy_video_only(body, rng):
     assert [f.options.edge_fraction for f in lossless.anchors.foreground] == [0.0, 0.0]
     # the background one pixel off is tolerated on lossy colour video with inter-frame coding only
     intra = Tracker(body, cams, TrackOptions(inter_frame_video=False), backgrounds=[bg, grey])
-    assert [f.options.shift_px for f in lossy.anchors.foreground] == [SilhouetteOptions().shift_px, 0] == [1, 0]
+    assert [f.options.shift_px for f in lossy.anchors.foreground] == [INTER_FRAME_SHIFT_PX, 0] == [1, 0]
     assert [f.options.shift_px for f in lossless.anchors.foreground] == [0, 0]
     assert [f.options.shift_px for f in intra.anchors.foreground] == [0, 0]
     assert [f.options.edge_fraction for f in intra.anchors.foreground] == [SilhouetteOptions().edge_fraction, 0.0]
