@@ -4,7 +4,7 @@ of the full-size views and the mean error of the part origins against the truth 
     .venv/bin/python scripts/fit_restarts.py FOLDER [--restarts 5]
 
 FOLDER is an ``mvtrack simulate`` output or a harness recording (rig.yaml, body.yaml, guess.yaml,
-truth.jsonl, video.*, background.*). fit-init runs as ``mvtrack fit-init`` does; one JSON line on stdout
+truth.jsonl, video.* or video_CAM.*, background.* or background_CAM.*). fit-init runs as ``mvtrack fit-init`` does; one JSON line on stdout
 (fit-init's table on stderr); the fit goes to FOLDER/fit_restarts.jsonl.
 """
 
@@ -43,13 +43,16 @@ def main() -> int:
 
     F._fit_once = recorded
     d = args.folder
-    video = sorted(glob.glob(os.path.join(d, "video.*")))[0]
-    background = sorted(glob.glob(os.path.join(d, "background.*")))[0]
+    videos = sorted(glob.glob(os.path.join(d, "video.*"))) or sorted(glob.glob(os.path.join(d, "video_*.*")))
+    backgrounds = sorted(glob.glob(os.path.join(d, "background.*"))) or \
+        sorted(glob.glob(os.path.join(d, "background_*.*")))
+    if not videos:
+        raise SystemExit(f"{d}: no video.* or video_CAM.* file")
     out = os.path.join(d, "fit_restarts.jsonl")
     try:
         with contextlib.redirect_stdout(sys.stderr):   # fit-init's own table
-            cli(["-q", "fit-init", os.path.join(d, "rig.yaml"), video, "--body", os.path.join(d, "body.yaml"),
-                 "--guess", os.path.join(d, "guess.yaml"), "--background", background,
+            cli(["-q", "fit-init", os.path.join(d, "rig.yaml"), *videos, "--body", os.path.join(d, "body.yaml"),
+                 "--guess", os.path.join(d, "guess.yaml"), *[a for b in backgrounds for a in ("--background", b)],
                  "--restarts", str(args.restarts), "-o", out], standalone_mode=False)
     finally:
         F._fit_once = fit_once
