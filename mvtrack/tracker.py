@@ -84,6 +84,16 @@ RESIDUAL_HISTORY = 30
 PHOTOMETRIC_PRIOR = 0.0
 #: Damped-velocity factor of the motion prediction (measured; see README).
 PREDICT_DAMPING = 0.7
+#: Flags of a frame whose change of pose may be no motion to go on with: a re-fit's (``refit``)
+#: holds its correction of the estimate as well as the motion the flow missed, a jump's
+#: (``pose_jump``, even where the silhouettes then confirmed the jumped pose) may be a wrong
+#: solution. The next frame is solved twice, from the motion prediction and from the pose itself,
+#: and the better solve is kept (:func:`better_solve`; flag ``unpredicted`` where it is the second).
+#: Measured (docs/robustness.md, Session 13): a punch without a clip, where a re-fit at frame 98
+#: restored the arms and the correction, predicted on, started 6 jumps in a row that carried a hand
+#: 0.55 m off: 29.3 -> 15.7 mm. Never predicting after such a frame was no rule: the paper 3.3
+#: pitch 8.1 -> 31.9 mm (the whip's re-fits catch up with motion that has to be continued).
+SOLVE_BOTH_AFTER = frozenset({"refit", "pose_jump"})
 #: A pose jump (the frame is 'diverged'): motion within one frame faster than a human body moves:
 #: root speed (m/s), and rotation speed (rad/s) of the root or of any part relative to its parent
 #: (fast kicks and punches: hands and feet 10-12 m/s, knee and elbow extension about 35 rad/s).
@@ -777,6 +787,35 @@ def next_loss_state(lost: bool, status: str, flags) -> bool:
     return starts_loss(status, flags) or (lost and policy_status(status) != STATUS_OK)
 
 
+def motion_prediction(body: Body, prev_pose: Pose | None, pose: Pose, options) -> np.ndarray | None:
+    """The increment the next frame's solve starts from: the damped motion of the last frame.
+
+    Args:
+        prev_pose, pose: the poses of the two frames before it (as written; ``prev_pose`` None: none).
+        options: :class:`TrackOptions` (``predict``, ``predict_damping``).
+
+    Returns:
+        (n,) ``predict_damping`` times the increment from ``prev_pose`` to ``pose``, or None (start
+        from ``pose``: prediction off, or no frame before).
+    """
+    if not options.predict or prev_pose is None:
+        return None
+    return options.predict_damping * increment_between(body, prev_pose, pose)
+
+
+def better_solve(res_a, pose_a: Pose, res_b, pose_b: Pose, pose_ref: Pose, fps: float) -> bool:
+    """Is solve ``a`` of a frame (from ``pose_ref``) better than solve ``b`` of the same frame pair?
+
+    An ok solve beats one that is not; then one without a :func:`pose_jump` from ``pose_ref`` beats a
+    jump; then the lower final residual wins (both are measured on the same frame pair's equations,
+    rendered at ``pose_ref``); a tie keeps ``b``.
+    """
+    def rank(res, pose):
+        return (res.status != STATUS_OK, pose_jump(pose_ref, pose, fps), res.residual)
+
+    return rank(res_a, pose_a) < rank(res_b, pose_b)
+
+
 def _flag_jump(res: FrameResult, pose_a: Pose, pose_b: Pose, fps: float) -> None:
     if res.status == STATUS_OK and pose_jump(pose_a, pose_b, fps):
         res.status = STATUS_DIVERGED
@@ -1014,9 +1053,10 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
     prev_pose: Pose | None = None
     history: list[float] = []
     lost = False  # a frame was lost or diverged: the following ones are lost until recovered
+    last_flags: list = []   # as written with the last frame
     if resume is not None:
         prev_pose = None if resume.T_prev is None else pose_from_world(body, resume.T_prev)
-        history, lost = list(resume.history), resume.lost
+        history, lost, last_flags = list(resume.history), resume.lost, list(resume.flags)
         tracker.stale = {vi for vi, c in enumerate(tracker.cameras) if f"frozen:{c.name}" in resume.flags}
     frame = first_frame
     n = 0
@@ -1046,12 +1086,17 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
             if tracker.keyframes is not None:   # the background behind the subject, as it leaves
                 tracker.keyframes.learn_background(n, renders)
             tracker.rng = np.random.default_rng([options.seed, frame])  # per frame (resume)
-            delta_pred = None
-            if options.predict and prev_pose is not None:
-                delta_pred = options.predict_damping * increment_between(body, prev_pose, pose)
+            delta_pred = motion_prediction(body, prev_pose, pose, options)
             tracker.check_views()
             new_pose, res = tracker.solve_frame(pose, renders, delta_pred)
-            if res.status == STATUS_DIVERGED and delta_pred is not None:
+            both = delta_pred is not None and not SOLVE_BOTH_AFTER.isdisjoint(last_flags)
+            if both:   # the last change of pose may be a correction: also solve from the pose itself
+                tracker.rng = np.random.default_rng([options.seed, frame])   # as the first solve had it
+                new_pose2, res2 = tracker.solve_frame(pose, renders, None)
+                if better_solve(res2, new_pose2, res, new_pose, pose, fps):
+                    new_pose, res = new_pose2, res2
+                    res.flags = sorted(set(res.flags) | {"unpredicted"})
+            if res.status == STATUS_DIVERGED and delta_pred is not None and not both:
                 # the prediction may have thrown the solve off: retry from the reference pose
                 new_pose2, res2 = tracker.solve_frame(pose, renders, None)
                 if res2.status == STATUS_OK or res2.residual < res.residual:
@@ -1075,7 +1120,7 @@ def _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, pr
             lost = next_loss_state(lost, res.status, res.flags)
             if res.status == STATUS_OK:
                 history = (history + [round(res.residual, 4)])[-RESIDUAL_HISTORY:]  # as written
-            prev_pose, pose = pose, new_pose
+            prev_pose, pose, last_flags = pose, new_pose, res.flags
             tracker.advance()
             status = written_status(res.status, res.flags)
             res.timings["render"] = 1e3 * t_render

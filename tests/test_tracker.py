@@ -345,3 +345,40 @@ def test_simulated_pitch_with_a_background_clip(simulated):
     s = _cli_track_eval(folder, "poses_bg.jsonl", "--background", str(folder / "background.avi"))
     assert s["frames"] == 91 and s["lost_frames"] == 0, s
     assert s["joint_mean_mm"] < 10 and s["marker_mean_mm"] < 15, s
+
+
+def test_motion_prediction_continues_the_last_motion(body, rng):
+    from dataclasses import replace
+
+    from mvtrack.tracker import motion_prediction
+
+    opts = TrackOptions()
+    a = apply_increment(body, rest_pose(body), rng.normal(0, 0.3, body.layout.n))
+    d = rng.normal(0, 0.02, body.layout.n)
+    b = apply_increment(body, a, d)
+    np.testing.assert_allclose(motion_prediction(body, a, b, opts), opts.predict_damping * d, atol=1e-9)
+    assert motion_prediction(body, None, b, opts) is None
+    assert motion_prediction(body, a, b, replace(opts, predict=False)) is None
+
+
+def test_better_solve_ranks_ok_then_no_jump_then_residual(body):
+    from mvtrack.tracker import SOLVE_BOTH_AFTER, FrameResult, better_solve
+
+    # the frame after a re-fit or a jump is solved from both starts (the loop's rule)
+    assert SOLVE_BOTH_AFTER == {"refit", "pose_jump"}
+    fps = 60.0
+    ref = rest_pose(body)
+    near = apply_increment(body, ref, np.full(body.layout.n, 1e-3))
+    d = np.zeros(body.layout.n)
+    d[body.layout.part_slice(body.index["forearm_r"]).start] = 1.5   # 1.5 rad in 1/60 s: a jump
+    jumped = apply_increment(body, ref, d)
+
+    def res(status, residual):
+        return FrameResult(status, residual, 20.0, 5000, 9, 10.0, [], {})
+
+    assert better_solve(res("ok", 9.0), near, res("diverged", 5.0), near, ref, fps)
+    assert not better_solve(res("diverged", 5.0), near, res("ok", 9.0), near, ref, fps)
+    assert better_solve(res("ok", 9.0), near, res("ok", 5.0), jumped, ref, fps)
+    assert better_solve(res("ok", 5.0), near, res("ok", 9.0), near, ref, fps)
+    assert not better_solve(res("ok", 9.0), near, res("ok", 5.0), near, ref, fps)
+    assert not better_solve(res("ok", 5.0), near, res("ok", 5.0), near, ref, fps)   # a tie keeps b
