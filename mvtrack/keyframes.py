@@ -655,7 +655,12 @@ class KeyFrames:
             kept = good and not not_ok and mean2 < mean + IOU_GAIN
             good = good and not kept
             # a better fit is kept even when it does not recover the frame: the next re-fit starts closer
-            better = not jump and local and mean2 > mean + IOU_GAIN
+            # -- but not one that turns the trunk round (a lost frame's re-fit may: the body seen from
+            # behind fits the silhouettes as well; the H.264 spin of seed 7 without a clip: at frame 112
+            # an improved re-fit turned the whole body by 160 degrees, 88.7 -> 65.2 mm with this rule;
+            # docs/robustness.md, Session 13)
+            better = not jump and local and mean2 > mean + IOU_GAIN \
+                and self._trunk_turn(pose, new_pose) <= REFIT_MAX_TRUNK_TURN
             if good or better:
                 pose, iou, mean = new_pose, iou2, mean2
                 worst = _r4(np.nanmin(iou)) if np.isfinite(iou).any() else float("nan")

@@ -225,3 +225,22 @@ def test_a_lost_frame_is_refitted_from_the_last_trusted_frame_not_a_degraded_one
     lost_pose = refitted
     pose, res = pol.check(101, tracked, lost_pose, _frame_result(STATUS_LOST), lost=True)
     assert starts == [lost_pose, tracked]
+
+
+@pytest.mark.parametrize("turn, kept", [(0.3, True), (kf.REFIT_MAX_TRUNK_TURN + 0.4, False)])
+def test_a_refit_that_does_not_recover_may_not_turn_the_trunk(monkeypatch, turn, kept):
+    """A lost frame's re-fit that raises the overlap without reaching the recovery bound replaces the
+    pose ("improved": the next re-fit starts closer) only if it turns no trunk part by more than
+    REFIT_MAX_TRUNK_TURN (a body seen from behind fits a silhouette as well); one that recovers the
+    frame may turn it."""
+    bound = 0.92 - kf.IOU_ACCEPT_DROP
+    pol, tracked, refitted = _decision_policy(monkeypatch, bound - 0.10, bound - 0.05)
+    monkeypatch.setattr(pol, "_trunk_turn", lambda a, b: turn)
+    pose, res = pol.check(100, tracked, tracked, _frame_result(STATUS_LOST), lost=True)
+    assert res.terms["refit"] == ("improved" if kept else "failed")
+    assert pose is (refitted if kept else tracked)
+    assert res.status == STATUS_LOST and "refit_failed" in res.flags
+    pol, tracked, refitted = _decision_policy(monkeypatch, bound - 0.05, bound + 0.001)
+    monkeypatch.setattr(pol, "_trunk_turn", lambda a, b: turn)
+    pose, res = pol.check(100, tracked, tracked, _frame_result(STATUS_LOST), lost=True)
+    assert pose is refitted and res.terms["refit"] == "accepted" and "recovered" in res.flags
