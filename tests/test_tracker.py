@@ -333,14 +333,14 @@ def test_simulated_pitch_four_views_no_lost_frame(simulated):
     s = _cli_track_eval(folder, "poses.jsonl")
     assert s["frames"] == 91 and s["lost_frames"] == 0, s
     # without a clip of the empty scene: the temporal-median background holds the subject throwing
-    # in place in two of the four views, which take the first frame as background (measured 8.9 mm)
+    # in place in two of the four views, which take the first frame as background (measured 10.3 mm)
     assert s["joint_mean_mm"] < 20, s
 
 
 @pytest.mark.slow
 def test_simulated_pitch_with_a_background_clip(simulated):
     """The same pitch with the simulator's clip of the empty scene: every view's silhouette checks the
-    whip, whose flipped forearm a key-frame re-fit puts back (measured 5.8 mm, distal markers 8.5 mm)."""
+    whip, whose flipped forearm a key-frame re-fit puts back (measured 6.7 mm, distal markers 13.3 mm)."""
     folder = simulated("pitch")
     s = _cli_track_eval(folder, "poses_bg.jsonl", "--background", str(folder / "background.avi"))
     assert s["frames"] == 91 and s["lost_frames"] == 0, s
