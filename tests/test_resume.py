@@ -221,9 +221,12 @@ def test_resume_keeps_the_loss_state(tmp_path):
     assert all(r["status"] == "ok" for r in rows[:10])
     back = next((k for k in range(10, len(rows)) if rows[k]["status"] == "ok"), len(rows))
     assert back > 15 and (back == len(rows) or "recovered" in rows[back]["flags"])
-    # (an ill-conditioned frame during the loss is written diverged: it neither starts nor ends it)
+    # (a frame during the loss whose own solve diverges is written diverged with its reason: an
+    # ill-conditioned one neither starts nor ends the loss, a jump goes on with it)
     assert all({"after_loss", "refit_failed", "residual_high", "few_equations"} & set(r.get("flags", []))
-               or (r["status"] == "diverged" and "ill_conditioned" in r["flags"]) for r in rows[10:back])
+               or (r["status"] == "diverged" and {"ill_conditioned", "pose_jump", "residual_grew"} & set(r["flags"]))
+               for r in rows[10:back])
+    assert all(r["status"] != "ok" for r in rows[10:back])
     part.write_text("".join(open(whole, encoding="utf-8").read().splitlines(keepends=True)[:15]))
     assert load_state(part, _body(), 0).lost
     assert runner.invoke(main, ["-q", *track_args(cap, part, "--resume")]).exit_code == 0
