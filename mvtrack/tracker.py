@@ -92,7 +92,7 @@ PREDICT_DAMPING = 0.7
 #: Measured (docs/robustness.md, Session 13): a punch without a clip, where a re-fit at frame 98
 #: restored the arms and the correction, predicted on, started 6 jumps in a row that carried a hand
 #: 0.55 m off: 29.3 -> 15.7 mm. Never predicting after such a frame was no rule: the paper 3.3
-#: pitch 8.1 -> 31.9 mm (the whip's re-fits catch up with motion that has to be continued).
+#: pitch 8.1 -> 31.9 mm (there, it seems, the whip's re-fits catch up with motion to be continued).
 SOLVE_BOTH_AFTER = frozenset({"refit", "pose_jump"})
 #: A pose jump (the frame is 'diverged'): motion within one frame faster than a human body moves:
 #: root speed (m/s), and rotation speed (rad/s) of the root or of any part relative to its parent
