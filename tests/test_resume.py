@@ -370,3 +370,36 @@ def runner_ok(args) -> bool:
     res = CliRunner().invoke(main, ["-q", *args])
     assert res.exit_code == 0, res.output
     return True
+
+
+def test_the_frame_after_a_refit_or_a_jump_is_solved_from_both_starts(tmp_path, monkeypatch):
+    """The loop solves a frame whose last frame was flagged refit or pose_jump twice, the second time
+    without the prediction; other frames once (unless a diverged predicted solve is retried); and
+    only a frame so solved twice is flagged unpredicted."""
+    import mvtrack.tracker as trk
+
+    rng = np.random.default_rng(5)
+
+    def noise(i, views):
+        return [rng.integers(0, 256, v.shape, dtype=np.uint8) for v in views] if 10 <= i < 12 else views
+
+    cap = synth_capture(tmp_path / "noisy", 24, edit=noise, truth=False)
+    solves: list = []   # per frame from the second on: the solves' starts (True: predicted)
+    predict, solve = trk.motion_prediction, trk.Tracker.solve_frame
+    monkeypatch.setattr(trk, "motion_prediction", lambda *a: (solves.append([]), predict(*a))[1])
+    monkeypatch.setattr(trk.Tracker, "solve_frame",
+                        lambda self, pose, renders, delta: (solves[-1].append(delta is not None),
+                                                            solve(self, pose, renders, delta))[1])
+    out = tmp_path / "poses.jsonl"
+    assert CliRunner().invoke(main, ["-q", *track_args(cap, out)]).exit_code == 0
+    rows = lines_of(out)
+    assert len(solves) == len(rows) - 1
+    after = [k for k in range(2, len(rows)) if trk.SOLVE_BOTH_AFTER & set(rows[k - 1]["flags"])]
+    assert after   # the capture has re-fits and jumps
+    for k in range(1, len(rows)):
+        s = solves[k - 1]
+        if k in after:
+            assert s == [True, False], (k, s)
+        else:
+            assert s[0] == (k > 1) and (len(s) == 1 or (len(s) == 2 and not s[1])), (k, s)
+        assert "unpredicted" not in rows[k]["flags"] or k in after
