@@ -16,6 +16,7 @@ import pytest
 import yaml
 from click.testing import CliRunner
 
+from mvtrack import boards, bundle, calibreport
 from mvtrack import calibrate as cal
 from mvtrack import calibsim
 from mvtrack.camera import Camera, distort_normalized, look_at, project_cam
@@ -126,7 +127,7 @@ def test_rays_at_pixel_positions_project_back():
 
 def test_bundle_adjustment_jacobian_matches_finite_differences():
     rng = np.random.default_rng(0)
-    prob = cal._Problem(rng.integers(0, 2, 40), rng.integers(-1, 2, 40), rng.normal(size=(40, 3)) * 0.3,
+    prob = bundle._Problem(rng.integers(0, 2, 40), rng.integers(-1, 2, 40), rng.normal(size=(40, 3)) * 0.3,
                         rng.normal(size=(40, 2)), (0, 1, 2, 3), 8, 2, [3, 5], make_T(exp_so3([0.1, 0.2, 0.3]),
                                                                                      [0.1, 0, 0]), [], [])
     x = []
@@ -135,27 +136,27 @@ def test_bundle_adjustment_jacobian_matches_finite_differences():
     for f in range(2):
         x += list(rng.normal(size=3)) + list(rng.normal(size=3) * 0.1)
     x = np.array(x, float)
-    J = cal._jacobian(x, prob).toarray()
+    J = bundle._jacobian(x, prob).toarray()
     Jn = np.zeros_like(J)
     for k in range(len(x)):
         h = 1e-6 * max(1.0, abs(x[k]))
         xp, xm = x.copy(), x.copy()
         xp[k] += h
         xm[k] -= h
-        Jn[:, k] = (cal._residuals(xp, prob) - cal._residuals(xm, prob)) / (2 * h)
+        Jn[:, k] = (bundle._residuals(xp, prob) - bundle._residuals(xm, prob)) / (2 * h)
     assert np.abs(J - Jn).max() < 1e-5 * np.abs(Jn).max()
 
 
 def test_rotvec_to_matrix_matches_exp():
     rng = np.random.default_rng(2)
     r = np.vstack([rng.normal(size=(20, 3)), [[0, 0, 0], [1e-14, 0, 0]]])
-    R = cal.rotvec_to_matrix(r)
+    R = bundle.rotvec_to_matrix(r)
     for ri, Ri in zip(r, R):
         np.testing.assert_allclose(Ri, exp_so3(ri), atol=1e-12)
 
 
 def _det(cam, frame, uv, sharp=1.0):
-    return cal.Detection(cam, frame, np.arange(len(uv)), np.asarray(uv, float), sharp)
+    return boards.Detection(cam, frame, np.arange(len(uv)), np.asarray(uv, float), sharp)
 
 
 def test_select_views_rejects_blur_and_repeats_and_keeps_shared_frames():
@@ -213,7 +214,7 @@ def test_rendered_corners_are_where_the_cameras_project_them(target):
             if not calibsim.board_sees_whole(cam, target, T):
                 continue
             img = calibsim.render_board(cam, target, T, rng=rng)
-            det = cal.detect_board(img, target, i, k)
+            det = boards.detect_board(img, target, i, k)
             assert det is not None, f"board not found in frame {k}, {cam.name}"
             Tc = cam.T_cam_world @ T
             uv = project_cam(cam.K, cam.dist, target.points()[det.ids] @ Tc[:3, :3].T + Tc[:3, 3])
@@ -235,7 +236,7 @@ def test_small_charuco_views_are_searched_upscaled(monkeypatch):
              for i, cam in enumerate(rig.cameras) if calibsim.board_sees_whole(cam, CHARUCO, T)]
 
     def detections():
-        return [(k, cam, cal.detect_board(img, CHARUCO, i, k)) for k, i, cam, img in views]
+        return [(k, cam, boards.detect_board(img, CHARUCO, i, k)) for k, i, cam, img in views]
 
     found = [(k, cam, d) for k, cam, d in detections() if d is not None]
     errs = []
@@ -246,7 +247,7 @@ def test_small_charuco_views_are_searched_upscaled(monkeypatch):
     e = np.concatenate(errs)
     assert np.sqrt(np.mean(np.sum(e**2, axis=1))) < 2 * RENDER_CORNER_TOL_PX
     assert np.abs(e.mean(axis=0)).max() < 0.02, "no bias"
-    monkeypatch.setattr(cal, "BOARD_UPSCALE_WIDTH", 0)
+    monkeypatch.setattr(boards, "BOARD_UPSCALE_WIDTH", 0)
     native = sum(d is not None for _, _, d in detections())
     assert len(found) >= 6 and native <= len(found) // 3, (len(found), native)
 
@@ -262,15 +263,15 @@ def test_consistent_corners_drops_what_the_neighbours_contradict():
     uv = project_cam(cam.K, cam.dist, pts @ cam.T_cam_world[:3, :3].T + cam.T_cam_world[:3, 3])
     rng = np.random.default_rng(2)
     uv = uv + rng.normal(0, 0.05, uv.shape)
-    assert cal.consistent_corners(board.points()[:, :2], uv, board.square).all()
+    assert boards.consistent_corners(board.points()[:, :2], uv, board.square).all()
     bad = uv.copy()
     bad[27] += [2.0, 0.0]
     bad[36] += [0.0, -5.0]
-    keep = cal.consistent_corners(board.points()[:, :2], bad, board.square)
+    keep = boards.consistent_corners(board.points()[:, :2], bad, board.square)
     assert sorted(np.flatnonzero(~keep)) == [27, 36]
     # a detection with most corners astray is not to be trusted at all
     garbage = uv + rng.normal(0, 4.0, uv.shape)
-    assert not cal.consistent_corners(board.points()[:, :2], garbage, board.square).any()
+    assert not boards.consistent_corners(board.points()[:, :2], garbage, board.square).any()
 
 
 def test_small_oblique_chessboards_are_found_upscaled(monkeypatch):
@@ -283,7 +284,7 @@ def test_small_oblique_chessboards_are_found_upscaled(monkeypatch):
     rng = np.random.default_rng(4)
     views = [(cam, calibsim.render_board(cam, board, T, rng=rng)) for cam in rig.cameras]
     assert all(calibsim.board_sees_whole(cam, board, T) for cam, _ in views)
-    dets = [(cam, cal.detect_board(img, board, i, 0)) for i, (cam, img) in enumerate(views)]
+    dets = [(cam, boards.detect_board(img, board, i, 0)) for i, (cam, img) in enumerate(views)]
     found = [(cam, d) for cam, d in dets if d is not None]
     assert len(found) >= 4, len(found)
     errs = []
@@ -296,8 +297,8 @@ def test_small_oblique_chessboards_are_found_upscaled(monkeypatch):
         assert len(d.ids) >= 0.9 * board.n_points
         errs.append(d.uv - uv)
     assert np.abs(np.concatenate(errs).mean(axis=0)).max() < 0.1, "no bias"
-    diag = cal._BoardDiagnostics()
-    native = [cal.detect_board(img, board, i, 0, diagnostics=diag, upscaled=False) for i, (_, img) in enumerate(views)]
+    diag = boards._BoardDiagnostics()
+    native = [boards.detect_board(img, board, i, 0, diagnostics=diag, upscaled=False) for i, (_, img) in enumerate(views)]
     assert sum(d is not None for d in native) <= len(found) // 2
     assert diag.up_tries == 0
 
@@ -320,7 +321,7 @@ def test_large_views_are_searched_in_a_reduced_copy(monkeypatch):
             return (False, None) if _name == "findChessboardCorners" else _real(grey, *a, **k)
 
         monkeypatch.setattr(cv2, name, spy)
-    det = cal.detect_board(img, CHESS, 0, 0)
+    det = boards.detect_board(img, CHESS, 0, 0)
     assert sizes == [("findChessboardCorners", (720, 1280)), ("findChessboardCornersSB", (720, 1280))]
     Tc = cam.T_cam_world @ T
     uv = project_cam(cam.K, cam.dist, CHESS.points()[det.ids] @ Tc[:3, :3].T + Tc[:3, 3])
@@ -349,7 +350,7 @@ def test_turned_boards_get_the_target_order():
         for i, cam in enumerate(rig.cameras):
             if not calibsim.board_sees_whole(cam, CHESS, T):
                 continue
-            det = cal.detect_board(calibsim.render_board(cam, CHESS, T, rng=rng), CHESS, i, k)
+            det = boards.detect_board(calibsim.render_board(cam, CHESS, T, rng=rng), CHESS, i, k)
             if det is None:
                 continue
             Tc = cam.T_cam_world @ T
@@ -367,7 +368,7 @@ def test_canonical_order_undoes_mirror_and_turn():
     grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     truth = project_points_grid(cam, target, T)
     for variant in (truth, truth[::-1, ::-1], truth[:, ::-1], truth[::-1, :]):
-        g, amb = cal.canonical_chessboard_order(variant, grey, target)
+        g, amb = boards.canonical_chessboard_order(variant, grey, target)
         assert not amb
         np.testing.assert_allclose(g, truth)
 
@@ -417,7 +418,7 @@ def test_chessboard_cli_floor_world(chess_recording, tmp_path):
 @pytest.fixture(scope="module")
 def chess_detections(chess_recording):
     rig, poses, frames, _ = chess_recording
-    col = cal.BoardCollector(rig, CHESS)
+    col = boards.BoardCollector(rig, CHESS)
     for k, views in enumerate(frames):
         col.add(k, views)
     return col
@@ -434,14 +435,14 @@ def test_auto_distortion_estimates_the_terms_the_lenses_have(chess_recording, ch
     assert model in ("k1", "k1k2", "k1k2p1p2")
     res = cal.calibrate_boards(rig, dets, CHESS, cal.CalibrationOptions(reference_frame=3))
     assert res.distortion == model and res.to_dict()["distortion"] == model
-    assert cal.report_table(res).splitlines()[0].endswith(f"; lens distortion estimated: {model}")
+    assert calibreport.report_table(res).splitlines()[0].endswith(f"; lens distortion estimated: {model}")
     assert_accurate(errors_vs_truth(res.rig, rig, poses[3]), res.reports)
     for cam, true in zip(res.rig.cameras, rig.cameras):
         assert cam.dist[0] == pytest.approx(true.dist[0], abs=0.02)
     # the same board poses seen through distortion-free lenses
     flat = ring(height=2.5, look=(0, 0, 0.5), dist=np.zeros(5))
     rng = np.random.default_rng(11)
-    col = cal.BoardCollector(flat, CHESS)
+    col = boards.BoardCollector(flat, CHESS)
     for k, views in enumerate(calibsim.synthesize_calibration(flat, CHESS, len(poses), rng, poses=poses)):
         col.add(k, views)
     assert cal.select_distortion(flat, col.detections, CHESS) == "none"
@@ -455,7 +456,7 @@ def test_chessboard_board_world_and_table(chess_recording, chess_detections):
                                cal.CalibrationOptions(reference_frame=3))
     assert res.world == {"kind": "board", "frame": 3, "camera": res.world["camera"], "floor": False}
     assert_accurate(errors_vs_truth(res.rig, rig, poses[3]), res.reports)
-    lines = cal.report_table(res).splitlines()
+    lines = calibreport.report_table(res).splitlines()
     assert lines[0].startswith("world: board frame in frame 3")
     assert lines[1].split()[:5] == ["camera", "frames", "points", "rms", "px"]
     assert [ln.split()[0] for ln in lines[2:6]] == rig.names
@@ -466,7 +467,7 @@ def test_chessboard_board_world_and_table(chess_recording, chess_detections):
             assert np.abs(np.array(rep.origin_px) - uv[0]).max() < 0.5
     d = res.to_dict()
     assert json.loads(json.dumps(d)) == d
-    ov = cal.overlays(res, chess_detections.images)
+    ov = calibreport.overlays(res, chess_detections.images)
     assert set(ov) == set(rig.names)
 
 
@@ -526,7 +527,7 @@ def test_symmetric_board_flips_are_resolved():
     target = ChessboardTarget((8, 6), 0.1)
     rng = np.random.default_rng(31)
     poses = calibsim.board_poses(rig, target, 22, rng, roll=np.pi)
-    col = cal.BoardCollector(rig, target)
+    col = boards.BoardCollector(rig, target)
     for k, views in enumerate(calibsim.synthesize_calibration(rig, target, len(poses), rng, poses=poses)):
         col.add(k, views)
     assert all(d.ambiguous for d in col.detections)
@@ -649,7 +650,7 @@ def test_error_too_few_frames():
     rig = ring(n=1)
     rng = np.random.default_rng(4)
     poses = calibsim.board_poses(rig, CHESS, 2, rng)
-    col = cal.BoardCollector(rig, CHESS)
+    col = boards.BoardCollector(rig, CHESS)
     for k, views in enumerate(calibsim.synthesize_calibration(rig, CHESS, 2, rng, poses=poses)):
         col.add(k, views)
     with pytest.raises(CalibrationError, match=r"rec.avi: camera cam1: target found in 2 usable frames .* "
@@ -662,7 +663,7 @@ def test_error_charuco_wrong_layout_hint():
     cam = rig.cameras[0]
     img = calibsim.render_board(cam, CHARUCO, facing_pose(cam, CHARUCO, 3.0))
     small = CharucoTarget((5, 4), 0.15, 0.105, "DICT_4X4_50")  # holds markers 0..9 only
-    col = cal.BoardCollector(rig, small)
+    col = boards.BoardCollector(rig, small)
     col.add(0, [img])
     msg = col.never_found_message("v.avi")
     assert "ids up to 16" in msg and "holds ids 0..9" in msg
@@ -673,7 +674,7 @@ def test_blurred_views_are_rejected():
     cam = rig.cameras[0]
     rng = np.random.default_rng(6)
     poses = calibsim.board_poses(rig, CHESS, 6, rng)
-    col = cal.BoardCollector(rig, CHESS)
+    col = boards.BoardCollector(rig, CHESS)
     for k, T in enumerate(poses):
         img = calibsim.render_board(cam, CHESS, T, rng=rng)
         if k >= 4:

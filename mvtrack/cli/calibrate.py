@@ -63,6 +63,7 @@ def calibrate_cmd(rig_path, videos, target_path, output, as_json, overlay_dir, r
     Objects: the paper's model-based fit of the object's edges in one frame.
     The per-camera table (or --json) goes to stdout.
     """
+    from .. import boards, calibreport
     from .. import calibrate as cal
     from ..errors import CalibrationError
     from ..rig import load_rig, write_rig
@@ -94,7 +95,7 @@ def calibrate_cmd(rig_path, videos, target_path, output, as_json, overlay_dir, r
         result = cal.calibrate_object(rig, views, target, options, frame=object_frame)
         images = [{object_frame: v} for v in views]
     else:
-        collector = cal.BoardCollector(rig, target)
+        collector = boards.BoardCollector(rig, target)
         video = open_video(rig, paths, max_frames=max_frames)
         bar = None
         if progress_enabled():
@@ -119,11 +120,11 @@ def calibrate_cmd(rig_path, videos, target_path, output, as_json, overlay_dir, r
         images = collector.images
     write_rig(result.rig, output)
     if overlay_dir:
-        _write_overlays(cal.overlays(result, images), overlay_dir)
+        _write_overlays(calibreport.overlays(result, images), overlay_dir)
     if as_json:
         click.echo(json.dumps({"rig": os.fspath(output), **result.to_dict()}, indent=2))
     else:
-        click.echo(cal.report_table(result))
+        click.echo(calibreport.report_table(result))
 
 
 def _write_overlays(images: dict, folder: str) -> None:
