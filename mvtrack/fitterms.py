@@ -1,6 +1,6 @@
 """Fit-init's outline and coverage residuals of one region in one view, in numba.
 
-The fast path of :func:`mvtrack.fitinit._silhouette_terms` (which stays as the
+The fast path of :func:`mvtrack.fitresiduals._silhouette_terms` (which stays as the
 plain numpy reference, and the tests hold the two together): one pass over the
 region's box finds its outline pixels, the target pixels it leaves uncovered and
 its own pixels in raster order; a second computes each sampled pixel's residual,
@@ -83,7 +83,7 @@ def region_pixels(model, fg, top, bottom, left, right):
 @njit(cache=True, nogil=True)
 def _point(K, u, v, z, g_img_u, g_img_v, p_cam, g_cam, i):
     """Pixel ``(u, v)`` at depth ``z`` -> camera point; image gradient -> camera-frame gradient
-    (row i; the reference's operations in its order, see :func:`mvtrack.fitinit._world_gradient`)."""
+    (row i; the reference's operations in its order, see :func:`mvtrack.fitresiduals._world_gradient`)."""
     y = (v - K[1, 2]) / K[1, 1]
     x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
     pc0 = x * z
@@ -154,9 +154,9 @@ def silhouette_terms(cam, model: np.ndarray, labels: np.ndarray, depth: np.ndarr
                      sdf: np.ndarray, sdf_gx: np.ndarray, sdf_gy: np.ndarray, outline_weight: float,
                      coverage_weight: float, scale_px: float, offset: tuple[int, int] = (0, 0),
                      border: tuple[bool, bool, bool, bool] = (True,) * 4) -> list[tuple]:
-    """:func:`mvtrack.fitinit._silhouette_terms` (same arguments and chunks), in numba."""
-    from . import fitinit
-    from .fitinit import _stride_sample
+    """:func:`mvtrack.fitresiduals._silhouette_terms` (same arguments and chunks), in numba."""
+    from . import fitresiduals
+    from .fitresiduals import _stride_sample
 
     u0, v0 = offset
     K = np.ascontiguousarray(cam.K, float)
@@ -164,12 +164,12 @@ def silhouette_terms(cam, model: np.ndarray, labels: np.ndarray, depth: np.ndarr
     ov, ou, qv, qu, mv, mu = region_pixels(model, fg, *border)
     chunks = []
     if len(ou) and outline_weight > 0:
-        idx, sw = _stride_sample(len(ou), fitinit.MAX_OUTLINE_PER_VIEW)
+        idx, sw = _stride_sample(len(ou), fitresiduals.MAX_OUTLINE_PER_VIEW)
         r, part, pc, gc = outline_rows(ov[idx], ou[idx], labels, depth, sdf, sdf_gx, sdf_gy, K, u0, v0)
         chunks.append((r, np.full(len(r), outline_weight * sw), part, cam.cam_to_world(pc), gc @ R.T,
                        np.full(len(r), scale_px)))
     if len(qu) and len(mu) and coverage_weight > 0:
-        idx, sw = _stride_sample(len(qu), fitinit.MAX_COVERAGE_PER_VIEW)
+        idx, sw = _stride_sample(len(qu), fitresiduals.MAX_COVERAGE_PER_VIEW)
         _, lab = cv2.distanceTransformWithLabels((~model).astype(np.uint8), cv2.DIST_L2, 5,
                                                  labelType=cv2.DIST_LABEL_PIXEL)
         dist, part, pc, gc = coverage_rows(qv[idx], qu[idx], lab, mv, mu, labels, depth, K, u0, v0)

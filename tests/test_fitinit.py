@@ -17,12 +17,17 @@ from click.testing import CliRunner
 from conftest import ring_cameras
 
 from mvtrack.body import load_body
-from mvtrack.fitinit import (FitOptions, _Kinematics, _shape_rows, classify_colours, colour_classes,
-                             default_torso, downscale_mask, fit_pose, joint_prior, limb_groups, locate_on_floor,
-                             overlay_image, part_colours, render_labels, scale_body, search_heading)
+from mvtrack.bodyscale import limb_groups, scale_body
+from mvtrack.fitinit import FitOptions, default_torso, fit_pose, render_labels
+from mvtrack.fitlevels import downscale_mask
+from mvtrack.fitoverlay import overlay_image
+from mvtrack.fitresiduals import _Kinematics, _shape_rows
+from mvtrack.fitsearch import locate_on_floor, search_heading
 from mvtrack.guess import GuessSpec, pose_from_spec
 from mvtrack.imageops import level_camera
+from mvtrack.jointprior import joint_prior
 from mvtrack.kinematics import Pose, apply_increment, forward_kinematics, point_jacobian, rest_pose
+from mvtrack.partcolours import classify_colours, colour_classes, part_colours
 from mvtrack.render import Renderer
 from mvtrack.rotations import exp_so3
 from mvtrack.silhouette import Background, foreground_mask
@@ -578,7 +583,7 @@ def test_group_medians_equal_numpy_median_per_group():
     change with the speed-up)."""
     from types import SimpleNamespace
 
-    from mvtrack import fitinit as F
+    from mvtrack import fitresiduals as F
 
     rng = np.random.default_rng(7)
     lowered = 0

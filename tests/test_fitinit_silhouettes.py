@@ -3,7 +3,7 @@
 import numpy as np
 from conftest import ring_cameras
 
-from mvtrack.fitinit import _make_renderer, _SilhouetteRenderer
+from mvtrack.fitrender import _make_renderer, _SilhouetteRenderer
 from mvtrack.kinematics import forward_kinematics, rest_pose
 from mvtrack.rotations import exp_so3
 
@@ -40,7 +40,7 @@ def test_partial_silhouettes_equal_full_renders(body, rng):
 
 
 def test_forward_kinematics_from_a_reference_is_bitwise_equal(body, rng):
-    from mvtrack.fitinit import _fk_from
+    from mvtrack.fitrender import _fk_from
 
     P = len(body.parts)
     ref = _perturbed(body, rest_pose(body), rng, range(P))

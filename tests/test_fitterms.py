@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 from conftest import ring_cameras
 
-from mvtrack import fitinit, fitterms
+from mvtrack import fitresiduals, fitterms
 from mvtrack.camera import Camera
-from mvtrack.fitinit import _outline, _silhouette_terms, _smooth_gradients
+from mvtrack.fitlevels import _smooth_gradients
+from mvtrack.fitresiduals import _outline, _silhouette_terms
 from mvtrack.kinematics import Pose, forward_kinematics, rest_pose
 from mvtrack.render import Renderer
 from mvtrack.rotations import exp_so3
@@ -61,8 +62,8 @@ def _assert_same_chunks(ref, new):
 @pytest.mark.parametrize("caps", [(2500, 2500), (97, 61)])
 @pytest.mark.parametrize("skew", [0.0, 0.8])
 def test_terms_equal_the_numpy_reference_bit_for_bit(body, rng, monkeypatch, caps, skew):
-    monkeypatch.setattr(fitinit, "MAX_OUTLINE_PER_VIEW", caps[0])
-    monkeypatch.setattr(fitinit, "MAX_COVERAGE_PER_VIEW", caps[1])
+    monkeypatch.setattr(fitresiduals, "MAX_OUTLINE_PER_VIEW", caps[0])
+    monkeypatch.setattr(fitresiduals, "MAX_COVERAGE_PER_VIEW", caps[1])
     cam, labels, depth, fg = _scene(body, rng, skew)
     sdf, gx, gy = _smooth_gradients(signed_distance(fg))
     model = labels > 0

@@ -182,7 +182,9 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
 
     from ..body import load_body, write_body
     from ..errors import OutputError
-    from ..fitinit import FitOptions, fit_pose, locate_on_floor, overlay_image, search_heading
+    from ..fitinit import FitOptions, fit_pose
+    from ..fitoverlay import overlay_image
+    from ..fitsearch import locate_on_floor, search_heading
     from ..guess import (GuessSpec, check_spec_for_body, is_pose_file, load_guess, load_spec, parse_at,
                          pose_from_spec)
     from ..imageops import Undistorter

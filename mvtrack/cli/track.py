@@ -105,7 +105,7 @@ def _warm_up(body, cameras, T, backend: str) -> None:
     background decodes: one render of one view, thrown away (results do not depend on it)."""
     if backend != "numba":
         return
-    from ..fitinit import _make_renderer
+    from ..fitrender import _make_renderer
 
     _make_renderer(body, cameras[:1]).render(T, 0)
 
