@@ -249,7 +249,7 @@ class ForegroundModel:
                       np.float32(opt.shadow_min_brightness), int(opt.shift_px), score)
         if opt.median_px >= 3:
             score = cv2.medianBlur(score, 3 if opt.median_px < 5 else 5)
-        return suppress_halo(score, opt).view(np.uint8)
+        return suppress_halo(score, opt, view, mean).view(np.uint8)
 
     def mask(self, view: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 BGR -> (H, W) bool foreground silhouette (cleaned in the subject's box)."""

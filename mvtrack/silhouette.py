@@ -46,6 +46,9 @@ class SilhouetteOptions:
         median_px: median filter (3 or 5; smaller = off) of the per-pixel score.
         edge_fraction: near the boundary a pixel's score must reach this fraction
             of the strongest score within 2 px (0 = off), see :func:`raw_foreground`.
+        halo_luma: ... unless its brightness (luma) differs from the background's
+            by ``min_difference`` or more (the halo is a copy of a neighbour's
+            colour, its brightness the background's), see :func:`suppress_halo`.
         open_px: opening kernel (px at 240 lines; scaled with the image).
         close_px: closing kernel (px at 240 lines).
         min_blob_frac: blobs smaller than this fraction of the image are dropped.
@@ -71,6 +74,7 @@ class SilhouetteOptions:
     shadow_min_brightness: float = 0.55
     median_px: int = 3
     edge_fraction: float = 0.25
+    halo_luma: bool = True
     open_px: int = 0
     close_px: int = 3
     min_blob_frac: float = 0.0008
@@ -88,6 +92,14 @@ class SilhouetteOptions:
 #: 0.894 -> 0.901; FFV1 spin and punch 0.962 -> 0.961 and 0.966 -> 0.966 and MJPG punch 0.923 ->
 #: 0.922, where tracking measured worse with it (docs/robustness.md, Session 12).
 INTER_FRAME_SHIFT_PX = 1
+
+
+#: The masks of ``mvtrack fit-init``: without :attr:`SilhouetteOptions.halo_luma`. Measured on the first
+#: frames of 11 lossy recordings (the shipped sample, 7 harness and 3 seed-7 recordings, clip backgrounds,
+#: from their guesses; the error of the joint points summed, mm): 220.7 without, 209.8 with it, better on
+#: 7 of 11, but the shipped sample 9.9 -> 20.9 (a hand put elsewhere): which restart wins decides more
+#: than the masks do (docs/robustness.md, Sessions 12 and 14).
+FIT_INIT_OPTIONS = SilhouetteOptions(halo_luma=False)
 
 
 #: Image height the kernel sizes in :class:`SilhouetteOptions` refer to.
@@ -245,6 +257,14 @@ def _colour_score(alpha: np.ndarray, cd: np.ndarray, mean: np.ndarray, shadow_mi
     return np.maximum(score, dark).astype(np.float32)
 
 
+def gained_mean(frame: np.ndarray, background: Background,
+                options: SilhouetteOptions = SilhouetteOptions()) -> np.ndarray:
+    """(H, W, 3) the background's colour as the frame sees it: times the frame's :func:`global_gain`
+    when there is one."""
+    gains = global_gain(frame, background.mean, options.gain_tolerance)
+    return background.mean if gains is None else np.asarray(background.mean, np.float32) * gains
+
+
 def distortion_score(frame: np.ndarray, background: Background,
                      options: SilhouetteOptions = SilhouetteOptions()) -> np.ndarray:
     """Per-pixel foreground score: (H, W) float32, > 1 means foreground.
@@ -259,8 +279,7 @@ def distortion_score(frame: np.ndarray, background: Background,
     if frame.shape[:2] != background.shape:
         raise InputError(f"background is {background.shape[1]}x{background.shape[0]}, "
                          f"the frame {frame.shape[1]}x{frame.shape[0]}")
-    gains = global_gain(frame, background.mean, options.gain_tolerance)
-    mean = background.mean if gains is None else np.asarray(background.mean, np.float32) * gains
+    mean = gained_mean(frame, background, options)
     alpha, cd = colour_distortion(frame, mean)
     if background.sigma is None:
         sigma = max(MIN_NOISE, float(np.median(cd)) / RAYLEIGH_MEDIAN)
@@ -288,22 +307,51 @@ def raw_foreground(frame: np.ndarray, background: Background,
     """Per-pixel foreground decision before morphology: (H, W) bool.
 
     Pixels within two of the boundary must also reach ``edge_fraction`` of the
-    strongest score around them (5x5): the halo that lossy video (ringing,
+    strongest score around them (5x5), or differ from the background in
+    brightness (``halo_luma``): the halo that lossy video (ringing,
     subsampled chroma) and blur leave next to a contrasty subject is a weak
     copy of its neighbour's difference, not foreground of its own.
     """
-    return suppress_halo(distortion_score(frame, background, options), options)
+    score = distortion_score(frame, background, options)   # (it checks the shapes)
+    mean = gained_mean(frame, background, options) if options.halo_luma and options.edge_fraction > 0 else None
+    return suppress_halo(score, options, frame, mean)
 
 
-def suppress_halo(score: np.ndarray, options: SilhouetteOptions = SilhouetteOptions()) -> np.ndarray:
+#: Luma weights of B, G, R (ITU-R BT.601, as OpenCV's grey): the brightness :func:`suppress_halo`
+#: compares.
+LUMA_BGR = np.array([0.114, 0.587, 0.299], np.float32)
+
+
+def suppress_halo(score: np.ndarray, options: SilhouetteOptions = SilhouetteOptions(),
+                  frame: np.ndarray | None = None, mean: np.ndarray | None = None) -> np.ndarray:
     """(H, W) float32 score (> 1 foreground) -> (H, W) bool decision, the pixels within two of its
-    boundary below ``options.edge_fraction`` of the strongest score around them (5x5) dropped."""
+    boundary below ``options.edge_fraction`` of the strongest score around them (5x5) dropped --
+    given the (H, W, 3) colour ``frame`` and the background colour ``mean`` it was scored against
+    (``options.halo_luma``), only those whose luma is within ``options.min_difference`` of the
+    background's.
+
+    Lossy video codes colour at half the resolution of brightness (4:2:0 chroma) and rings around
+    sharp colour steps, so the halo beside a subject carries its colour but the background's
+    brightness. A weak pixel of a limb whose colour is close to the background's (green trousers
+    on a green floor) next to a contrasty part is no such halo: it differs in brightness.
+    Measured on the dropped pixels of the harness's lossy recordings (clip backgrounds, true
+    silhouettes): the halo's luma difference has a median of 6-8 grey levels, 75-91 % of it
+    under 12; the subject's pixels dropped with it 33-44, 7-13 % under 12. Masks against the true
+    silhouettes (IoU, 17 frames x 4 views): H.264 punch 0.901 -> 0.925, spin 0.901 -> 0.922,
+    MJPG punch 0.923 -> 0.951, and on a subject whose legs nearly match the floor (seed 7) H.264
+    0.780 -> 0.858, MJPG 0.850 -> 0.922 (docs/robustness.md, Session 14)."""
     fg = score > 1.0
     if options.edge_fraction > 0 and fg.any():
         k = np.ones((5, 5), np.uint8)
         band = fg & (cv2.erode(fg.astype(np.uint8), k, borderType=cv2.BORDER_REPLICATE) == 0)
         local_max = cv2.dilate(score, k)
-        fg &= ~(band & (score < options.edge_fraction * local_max))
+        weak = band & (score < options.edge_fraction * local_max)
+        if options.halo_luma and frame is not None and mean is not None and frame.ndim == 3:
+            v, u = np.nonzero(weak)
+            dy = np.abs(frame[v, u].astype(np.float32) @ LUMA_BGR - np.asarray(mean, np.float32)[v, u] @ LUMA_BGR)
+            bright = dy >= options.min_difference
+            weak[v[bright], u[bright]] = False
+        fg &= ~weak
     return fg
 
 

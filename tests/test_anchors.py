@@ -251,6 +251,45 @@ def test_fast_foreground_drops_the_halo_of_lossy_video(rng):
     assert iou(fm.mask(view), truth) > 0.95
 
 
+def test_the_halo_has_the_background_s_brightness_a_dim_limb_does_not(rng):
+    """Beside a contrasty part, a weak pixel is dropped as halo only where its brightness is the
+    background's (lossy video's halo: subsampled chroma, ringing); a limb whose colour is close to
+    the background's but brighter by more than ``min_difference`` stays, in the fast path as in the
+    reference. Without ``halo_luma`` the limb's pixels next to the part are dropped as well."""
+    import cv2
+
+    H, W = 120, 160
+    grey = np.full((H, W, 3), 100.0, np.float32)
+    frames = [np.clip(grey + rng.normal(0, 1.5, grey.shape), 0, 255).astype(np.uint8) for _ in range(9)]
+    from mvtrack.silhouette import LUMA_BGR, background_from_frames
+
+    model = background_from_frames(frames)
+    view = np.clip(grey + rng.normal(0, 1.5, grey.shape), 0, 255).astype(np.uint8)
+    block = np.zeros((H, W), bool)
+    block[40:80, 60:100] = True
+    limb = np.zeros((H, W), bool)
+    limb[40:80, 100:103] = True                       # 3 px wide, against the block's right side
+    halo = (cv2.dilate(block.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0) & ~block & ~limb
+    halo[:, 100:] = False
+    strong = np.array([250.0, 20.0, 250.0], np.float32)
+    c = grey[0, 0] + 0.2 * (strong - grey[0, 0])
+    c += float(grey[0, 0] @ LUMA_BGR - c @ LUMA_BGR)   # the block's colour, the background's brightness
+    view[block] = strong.astype(np.uint8)
+    view[halo] = np.clip(c, 0, 255).astype(np.uint8)
+    view[limb] = (115, 115, 115)                       # brighter by 15 grey levels, the same chromaticity
+    for luma in (True, False):
+        opt = SilhouetteOptions(halo_luma=luma)
+        raw = A.ForegroundModel(model, opt).raw(view).astype(bool)
+        assert np.array_equal(raw, raw_foreground(view, model, opt))
+        assert np.count_nonzero(raw & halo) < 0.2 * halo.sum(), (np.count_nonzero(raw & halo), halo.sum())
+        if luma:
+            assert np.count_nonzero(raw & limb) > 0.9 * limb.sum()
+        else:
+            assert np.count_nonzero(raw & limb) < 0.7 * limb.sum(), np.count_nonzero(raw & limb, axis=0)[99:104]
+    no_halo = A.ForegroundModel(model, SilhouetteOptions(edge_fraction=0.0)).raw(view).astype(bool)
+    assert np.count_nonzero(no_halo & halo) > 0.8 * halo.sum()   # the halo is strong enough to count
+
+
 def test_foreground_tolerates_a_background_one_pixel_off(rng):
     """Sharp background edges a pixel or two away from where the model has them (ringing of a clip
     encoded apart from the video, a camera's vibration) are not foreground with ``shift_px = 1``

@@ -191,7 +191,7 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
     from ..motions import root_heading
     from ..posefile import PoseFrame, write_poses
     from ..rig import load_rig
-    from ..silhouette import Background, foreground_masks
+    from ..silhouette import FIT_INIT_OPTIONS, Background, foreground_masks
 
     if heading is not None and not np.isfinite(heading):
         raise click.BadParameter(f"expected a finite angle in degrees, got {heading}", param_hint="--heading")
@@ -226,7 +226,7 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
     # measured on lossy video it lowered fit-init's error on 5 of 8 recordings (sum 191.6 -> 149.7 mm)
     # but raised the shipped sample's past the 15 mm bound, where the restarts' choice by overlap
     # decides more than the masks do (docs/robustness.md, Session 12)
-    masks = foreground_masks(views, bgs)
+    masks = foreground_masks(views, bgs, FIT_INIT_OPTIONS)
     if not background and not any(m.any() for m in masks):
         from ..errors import TrackingError
 
