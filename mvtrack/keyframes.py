@@ -185,6 +185,13 @@ FIRST_FRAME_HOLE_PX = 4
 #: kick60 12.8 -> 13.1, cartwheel60 8.4 (no first-frame background); mp4v kick60 36.5 -> 11.7,
 #: punch60 45.9 -> 25.4. Lossless and grey video keep 12.
 FIRST_FRAME_LOSSY_MIN_DIFF = 20.0
+#: ... and there a weak pixel beside a contrasty one is dropped as halo whatever its brightness
+#: (:attr:`mvtrack.silhouette.SilhouetteOptions.halo_luma` off). Measured on the 21 lossy harness runs
+#: without a clip (every view's background a first frame; mean of the mean joint errors, mm): 19.77 with
+#: it off, 21.72 on (13 of 21 runs better off), though its masks miss fewer of the subject's pixels
+#: outside the holes (H.264 punch 13.9 -> 9.8 %); the cause was not found (docs/robustness.md,
+#: Session 14).
+FIRST_FRAME_HALO_LUMA = False
 #: Partial holes, in the views that keep their background model: the model pixels it calls background at
 #: the first frame, opened by a disc of this radius (px at 240 rows) -- an initial pose a few centimetres
 #: off leaves thin strips along the outline, which the opening removes, while a median that holds a part
@@ -411,10 +418,11 @@ class KeyFrames:
                 continue
             fg = anchors.foreground[vi]
             # its noise: from each image; on lossy colour video (the views whose masks drop the halo)
-            # no difference below FIRST_FRAME_LOSSY_MIN_DIFF counts
+            # no difference below FIRST_FRAME_LOSSY_MIN_DIFF counts, and the halo is dropped whatever its
+            # brightness (FIRST_FRAME_HALO_LUMA)
             opts = fg.options
             if opts.edge_fraction > 0:
-                opts = replace(opts, min_difference=_first_frame_min_difference(opts))
+                opts = replace(opts, min_difference=_first_frame_min_difference(opts), halo_luma=FIRST_FRAME_HALO_LUMA)
             anchors.foreground[vi] = ForegroundModel(Background(np.ascontiguousarray(und[vi], np.float32)),
                                                      opts)
             holes.append(cv2.dilate(model.astype(np.uint8), _disc(FIRST_FRAME_HOLE_PX * scale)).astype(bool))
@@ -608,7 +616,15 @@ class KeyFrames:
         spaced = not_ok or self.since_refit >= REFIT_MIN_GAP   # ok frames: not every frame
         outcome = None
         accept = max(IOU_ACCEPT_FLOOR, ref - IOU_ACCEPT_DROP)
-        if self.refit and not_ok and mean >= accept:
+        # a frame that is not ok right after one that was (a solve that jumped or diverged, not a loss):
+        # no pose of it may turn the trunk from the previous frame's by more than REFIT_MAX_TRUNK_TURN
+        # in one frame (silhouettes do not tell a turned trunk; docs/robustness.md, Session 14)
+        one_bad = not_ok and not lost
+
+        def turned(p: Pose) -> bool:
+            return one_bad and self._trunk_turn(pose_ref, p) > REFIT_MAX_TRUNK_TURN
+
+        if self.refit and not_ok and mean >= accept and not turned(pose):
             # the silhouettes confirm the pose as it is: the loss ends here
             res.status = STATUS_OK
             flags.add("recovered")
@@ -624,12 +640,12 @@ class KeyFrames:
             pose_before, mean_before = pose, mean
             new_pose, iou2 = self._refit(pose, masks, strong=not_ok or search, search=search)
             mean2 = _r4(np.nanmean(iou2)) if np.isfinite(iou2).any() else float("nan")
-            if not_ok and not mean2 >= accept and self.last_ok is not None:
+            if not_ok and (not mean2 >= accept or turned(new_pose)) and self.last_ok is not None:
                 # a solve that went astray (garbage frames, a jump): re-fit from the last ok frame's pose
                 # too (in memory only: a run resumed during a loss starts from the written pose)
                 alt, iou3 = self._refit(self.last_ok, masks, strong=True, search=search)
                 mean3 = _r4(np.nanmean(iou3)) if np.isfinite(iou3).any() else float("nan")
-                if mean3 > mean2:
+                if (mean3 > mean2 and not turned(alt)) or (turned(new_pose) and not turned(alt)):
                     new_pose, iou2, mean2 = alt, iou3, mean3
             self.seconds += time.perf_counter() - t0
             res.timings["refit"] = 1e3 * (time.perf_counter() - t0)
@@ -637,7 +653,7 @@ class KeyFrames:
             # not see a limb's twist, which the fit sets towards its rest angle)
             jump = float(np.linalg.norm(new_pose.t_root - pose.t_root)) > (REFIT_MAX_SHIFT_LOST if not_ok
                                                                            else REFIT_MAX_SHIFT) \
-                or (not not_ok and self._trunk_turn(pose, new_pose) > REFIT_MAX_TRUNK_TURN)
+                or (not not_ok and self._trunk_turn(pose, new_pose) > REFIT_MAX_TRUNK_TURN) or turned(new_pose)
             # a frame that is ok is corrected locally: a re-fit that moves a joint or a hand or foot
             # farther is another solution the silhouettes allow as well, not a correction
             # -- unless it restores a degraded frame's overlap to what good fits reach now: then the

@@ -227,6 +227,38 @@ def test_a_lost_frame_is_refitted_from_the_last_trusted_frame_not_a_degraded_one
     assert starts == [lost_pose, tracked]
 
 
+@pytest.mark.parametrize("lost", [False, True])
+def test_a_bad_solve_after_an_ok_frame_may_not_turn_the_trunk(monkeypatch, lost):
+    """A frame whose solve jumped right after an ok frame is confirmed or recovered only by a pose
+    whose trunk is within REFIT_MAX_TRUNK_TURN of the previous frame's: the silhouettes confirm a
+    turned trunk as well (the H.264 punch without a clip, docs/robustness.md, Session 14). The jumped
+    pose and its re-fit are turned here, the re-fit from the last ok frame is not, and is taken. During
+    a loss (``lost``) no such bound holds: the jumped pose is confirmed as it is."""
+    from mvtrack.kinematics import Pose
+
+    bound = 0.92 - kf.IOU_ACCEPT_DROP
+    pol, previous, refitted = _decision_policy(monkeypatch, bound + 0.01, bound + 0.01)
+    jumped = Pose(np.tile(np.eye(3), (12, 1, 1)), np.array([0.0, 0.02, 0.0]))
+    alt = Pose(np.tile(np.eye(3), (12, 1, 1)), np.array([0.0, 0.0, 0.01]))
+    pol.last_ok = previous
+    starts = []
+    monkeypatch.setattr(pol, "_refit", lambda pose, masks, strong=False, search=False:
+                        (starts.append(pose), (refitted if pose is jumped else alt, np.full(4, bound + 0.01)))[1])
+    monkeypatch.setattr(pol, "_trunk_turn", lambda a, b: kf.REFIT_MAX_TRUNK_TURN + 0.3
+                        if a is previous and (b is jumped or b is refitted) else 0.0)
+    pose, res = pol.check(100, previous, jumped, _frame_result(STATUS_LOST), lost=lost)
+    assert res.status == STATUS_OK and "recovered" in res.flags
+    if lost:
+        assert pose is jumped
+    else:
+        assert pose is alt and starts == [jumped, previous] and res.terms["refit"] == "accepted"
+    # a jumped pose whose trunk stayed is confirmed as it is
+    monkeypatch.setattr(pol, "_trunk_turn", lambda a, b: 0.0)
+    starts.clear()
+    pose, res = pol.check(101, previous, jumped, _frame_result(STATUS_LOST), lost=False)
+    assert pose is jumped and res.status == STATUS_OK and "recovered" in res.flags
+
+
 @pytest.mark.parametrize("turn, kept", [(0.3, True), (kf.REFIT_MAX_TRUNK_TURN + 0.4, False)])
 def test_a_refit_that_does_not_recover_may_not_turn_the_trunk(monkeypatch, turn, kept):
     """A lost frame's re-fit that raises the overlap without reaching the recovery bound replaces the
