@@ -347,7 +347,8 @@ def suppress_halo(score: np.ndarray, options: SilhouetteOptions = SilhouetteOpti
         local_max = cv2.dilate(score, k)
         weak = band & (score < options.edge_fraction * local_max)
         if options.halo_luma and frame is not None and mean is not None and frame.ndim == 3:
-            v, u = np.nonzero(weak)
+            idx = np.flatnonzero(weak)   # (np.nonzero of a 2-D mask takes ten times as long)
+            v, u = np.divmod(idx, weak.shape[1])
             dy = np.abs(frame[v, u].astype(np.float32) @ LUMA_BGR - np.asarray(mean, np.float32)[v, u] @ LUMA_BGR)
             bright = dy >= options.min_difference
             weak[v[bright], u[bright]] = False
