@@ -337,9 +337,9 @@ def suppress_halo(score: np.ndarray, options: SilhouetteOptions = SilhouetteOpti
     Measured on the dropped pixels of the harness's lossy recordings (clip backgrounds, true
     silhouettes): the halo's luma difference has a median of 6-8 grey levels, 75-91 % of it
     under 12; the subject's pixels dropped with it 33-44, 7-13 % under 12. Masks against the true
-    silhouettes (IoU, 17 frames x 4 views): H.264 punch 0.901 -> 0.925, spin 0.901 -> 0.922,
-    MJPG punch 0.923 -> 0.951, and on a subject whose legs nearly match the floor (seed 7) H.264
-    0.780 -> 0.858, MJPG 0.850 -> 0.922 (docs/robustness.md, Session 14)."""
+    silhouettes (IoU, 17 frames x 4 views, ``scripts/mask_iou.py``): H.264 punch 0.896 -> 0.923,
+    spin 0.891 -> 0.914, MJPG punch 0.920 -> 0.948, and on a subject whose legs nearly match the
+    floor (seed 7) H.264 0.786 -> 0.863, MJPG 0.849 -> 0.923 (docs/robustness.md, Session 14)."""
     fg = score > 1.0
     if options.edge_fraction > 0 and fg.any():
         k = np.ones((5, 5), np.uint8)
