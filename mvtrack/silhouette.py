@@ -276,6 +276,12 @@ def distortion_score(frame: np.ndarray, background: Background,
     median, which removes isolated noise without moving boundaries.
     The background is taken times the frame's :func:`global_gain` (when there is one).
     """
+    return _score_and_mean(frame, background, options)[0]
+
+
+def _score_and_mean(frame: np.ndarray, background: Background, options: SilhouetteOptions
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`distortion_score` and the background colour it compared with (:func:`gained_mean`)."""
     if frame.shape[:2] != background.shape:
         raise InputError(f"background is {background.shape[1]}x{background.shape[0]}, "
                          f"the frame {frame.shape[1]}x{frame.shape[0]}")
@@ -299,7 +305,7 @@ def distortion_score(frame: np.ndarray, background: Background,
     score = (score / thr).astype(np.float32)
     if options.median_px >= 3:
         score = cv2.medianBlur(score, 3 if options.median_px < 5 else 5)
-    return score
+    return score, mean
 
 
 def raw_foreground(frame: np.ndarray, background: Background,
@@ -312,8 +318,7 @@ def raw_foreground(frame: np.ndarray, background: Background,
     subsampled chroma) and blur leave next to a contrasty subject is a weak
     copy of its neighbour's difference, not foreground of its own.
     """
-    score = distortion_score(frame, background, options)   # (it checks the shapes)
-    mean = gained_mean(frame, background, options) if options.halo_luma and options.edge_fraction > 0 else None
+    score, mean = _score_and_mean(frame, background, options)
     return suppress_halo(score, options, frame, mean)
 
 
