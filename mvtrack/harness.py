@@ -277,7 +277,7 @@ def start_at(rec: Recording, start: int) -> Recording:
 
 def backgrounds(rec: Recording, kind: str = "clip"):
     """Per camera background model: ``clip`` (background.avi) or ``median`` (the video's temporal median)."""
-    from .anchors import backgrounds_from_video
+    from .foreground import backgrounds_from_video
 
     if kind not in rec.backgrounds:
         if kind == "clip":
@@ -327,7 +327,7 @@ class Run:
 def run(rec: Recording, options, name: str = "", background: str = "clip", frames: int | None = None) -> Run:
     """Track the recording with ``options``; per-frame errors against its truth."""
     from .evaluate import evaluate
-    from .tracker import track
+    from .trackrun import track
 
     vid = rec.frames if frames is None else rec.frames[:frames]
     options = replace(options, lossy_video=not rec.lossless, inter_frame_video=not rec.intra_only)  # as track

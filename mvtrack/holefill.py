@@ -53,7 +53,7 @@ class HoleFiller:
     """Per view background models whose holes shrink as the subject leaves them.
 
     Args:
-        foreground: per view :class:`~mvtrack.anchors.ForegroundModel` (as the holes were found).
+        foreground: per view :class:`~mvtrack.foreground.ForegroundModel` (as the holes were found).
         holes: per view (H, W) bool hole, or None.
         tolerance: per view, the largest per-channel difference (grey levels) of two observations
             of one background colour.
@@ -155,7 +155,7 @@ class HoleFiller:
         """
         import cv2
 
-        from .anchors import ForegroundModel
+        from .foreground import ForegroundModel
         from .keyframes import _disc
         from .silhouette import Background
 

@@ -390,7 +390,7 @@ class KeyFrames:
         """
         import cv2
 
-        from .anchors import ForegroundModel
+        from .foreground import ForegroundModel
         from .silhouette import Background
 
         tr, anchors = self.tracker, self.tracker.anchors

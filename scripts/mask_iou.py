@@ -29,7 +29,7 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=17, help="frames sampled evenly over each recording")
     args = ap.parse_args()
     from mvtrack import harness
-    from mvtrack.anchors import ForegroundModel
+    from mvtrack.foreground import ForegroundModel
     from mvtrack.fitinit import render_labels
     from mvtrack.kinematics import pose_from_world
     from mvtrack.silhouette import INTER_FRAME_SHIFT_PX, SilhouetteOptions

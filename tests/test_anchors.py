@@ -1,5 +1,6 @@
-"""The tracker's absolute terms (mvtrack.anchors): rows against finite differences, masks,
-and the silhouette term alone pulling a displaced pose back onto a known silhouette."""
+"""The tracker's absolute terms (mvtrack.anchors, mvtrack.silterms; the masks: mvtrack.foreground):
+rows against finite differences, masks, and the silhouette term alone pulling a displaced pose back
+onto a known silhouette."""
 
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ from conftest import ring_cameras
 
 from mvtrack import anchors as A
 from mvtrack import equations as eq
+from mvtrack import foreground as FG
+from mvtrack import silterms as ST
 from mvtrack.imageops import bilinear
 from mvtrack.kinematics import apply_increment, forward_kinematics, pose_from_world, rest_pose
 from mvtrack.silhouette import (INTER_FRAME_SHIFT_PX, Background, SilhouetteOptions, clean_mask, foreground_mask, iou,
@@ -42,7 +45,7 @@ def _disc_frame(cam, centre, radius, levels=1):
     w, h = cam.size
     uu, vv = np.meshgrid(np.arange(w), np.arange(h))
     mask = (uu - centre[0]) ** 2 + (vv - centre[1]) ** 2 < radius**2
-    return A.silhouette_frame(mask, levels), mask
+    return ST.silhouette_frame(mask, levels), mask
 
 
 def _points_on_parts(body, rng, n_per_part=8):
@@ -52,7 +55,7 @@ def _points_on_parts(body, rng, n_per_part=8):
         ps.append(part.vertices[idx] * rng.uniform(0.6, 1.0, (n_per_part, 1)))
         starts.append(starts[-1] + n_per_part)
     p = np.concatenate(ps)
-    return eq.PointSet(p, np.full(len(p), -A.OUTLINE_INSET_PX), np.ones(len(p)), np.array(starts, np.int64),
+    return eq.PointSet(p, np.full(len(p), -ST.OUTLINE_INSET_PX), np.ones(len(p)), np.array(starts, np.int64),
                        np.zeros((len(p), 2)))
 
 
@@ -104,11 +107,11 @@ def test_coverage_rows_match_finite_differences(body, rng):
     import cv2
 
     mask = cv2.dilate((labels > 0).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
-    cov = A.coverage_points(labels, depth, mask, cam.K, cam.T_world_cam, T, cols.active, stride=2)
+    cov = ST.coverage_points(labels, depth, mask, cam.K, cam.T_world_cam, T, cols.active, stride=2)
     assert cov.size > 50
     K1 = cam.scaled(0.5).K
     ne = eq.NormalEquations(len(body.parts), cols.n)
-    A.accumulate_coverage(ne, cov, T, cam.T_cam_world, K1, huber_c=1e6, weight=1.3)
+    ST.accumulate_coverage(ne, cov, T, cam.T_cam_world, K1, huber_c=1e6, weight=1.3)
     H, g = ne.finish(T, cols)
     part = np.repeat(np.arange(len(body.parts)), np.diff(cov.part_start))
     ps = eq.PointSet(cov.p_part, np.zeros(cov.size), np.ones(cov.size), cov.part_start, np.zeros((cov.size, 2)))
@@ -184,22 +187,22 @@ def _noisy_scene(rng, colour=(40, 160, 90)):
 
 def test_fast_foreground_equals_the_silhouette_module(rng):
     model, view, truth = _noisy_scene(rng)
-    fm = A.ForegroundModel(model)
+    fm = FG.ForegroundModel(model)
     mask = fm.mask(view)
     ref = foreground_mask(view, model)
     assert np.array_equal(mask, ref)
     assert iou(mask, truth) > 0.97
     # single-frame background (noise estimated per image)
     single = Background(model.mean, None)
-    assert np.array_equal(A.ForegroundModel(single).mask(view), foreground_mask(view, single))
+    assert np.array_equal(FG.ForegroundModel(single).mask(view), foreground_mask(view, single))
     # clean_roi equals clean_mask on a raw decision; empty in, empty out
     raw = fm.raw(view)
-    np.testing.assert_array_equal(A.clean_roi(raw)[0], clean_mask(raw))
-    m0, box = A.clean_roi(np.zeros_like(raw))
+    np.testing.assert_array_equal(FG.clean_roi(raw)[0], clean_mask(raw))
+    m0, box = FG.clean_roi(np.zeros_like(raw))
     assert box is None and not m0.any()
     specks = np.zeros_like(raw)
     specks[10:12, 10:12] = 1                              # only blobs too small to keep
-    m1, box = A.clean_roi(specks)
+    m1, box = FG.clean_roi(specks)
     assert box is None and not m1.any() and not clean_mask(specks).any()
 
 
@@ -211,7 +214,7 @@ def test_chroma_kernel_equals_colour_distortion_bit_for_bit(rng):
     view = rng.integers(0, 256, (61, 83, 3)).astype(np.uint8)
     for mean in (rng.uniform(0, 255, (61, 83, 3)).astype(np.float32),
                  np.ascontiguousarray(view.astype(np.float32) * np.float32(1.0137)), np.zeros((61, 83, 3), np.float32)):
-        np.testing.assert_array_equal(A.chroma_distortion(view, mean), colour_distortion(view, mean)[1])
+        np.testing.assert_array_equal(FG.chroma_distortion(view, mean), colour_distortion(view, mean)[1])
 
 
 def test_fast_foreground_equals_the_silhouette_module_under_a_gain(rng):
@@ -220,11 +223,11 @@ def test_fast_foreground_equals_the_silhouette_module_under_a_gain(rng):
     model, view, truth = _noisy_scene(rng)
     for gains in ((1.2, 1.2, 1.2), (1.1, 1.0, 0.92)):
         changed = np.clip(view.astype(np.float32) * np.float32(gains), 0, 255).astype(np.uint8)
-        fm = A.ForegroundModel(model)
+        fm = FG.ForegroundModel(model)
         assert np.array_equal(fm.mask(changed), foreground_mask(changed, model))
         assert iou(fm.mask(changed), truth) > 0.95
         single = Background(model.mean, None)
-        assert np.array_equal(A.ForegroundModel(single).mask(changed), foreground_mask(changed, single))
+        assert np.array_equal(FG.ForegroundModel(single).mask(changed), foreground_mask(changed, single))
 
 
 def test_fast_foreground_drops_the_halo_of_lossy_video(rng):
@@ -241,11 +244,11 @@ def test_fast_foreground_drops_the_halo_of_lossy_video(rng):
     # the halo rule alone (shift_px 0, the default): this background is white noise, every pixel
     # an edge, where the misregistration tolerance would take the closest of 5 unrelated colours
     opt = SilhouetteOptions()
-    fm = A.ForegroundModel(model, opt)
+    fm = FG.ForegroundModel(model, opt)
     raw = fm.raw(view).astype(bool)
     ref = raw_foreground(view, model, opt)
     assert np.array_equal(raw, ref)
-    no_halo = A.ForegroundModel(model, replace(opt, edge_fraction=0.0)).raw(view).astype(bool)
+    no_halo = FG.ForegroundModel(model, replace(opt, edge_fraction=0.0)).raw(view).astype(bool)
     assert np.count_nonzero(no_halo & ring) > 0.5 * ring.sum()     # the halo is strong enough to count
     assert np.count_nonzero(raw & ring) < 0.2 * ring.sum()         # ... and suppressed
     assert iou(fm.mask(view), truth) > 0.95
@@ -279,14 +282,14 @@ def test_the_halo_has_the_background_s_brightness_a_dim_limb_does_not(rng):
     view[limb] = (115, 115, 115)                       # brighter by 15 grey levels, the same chromaticity
     for luma in (True, False):
         opt = SilhouetteOptions(halo_luma=luma)
-        raw = A.ForegroundModel(model, opt).raw(view).astype(bool)
+        raw = FG.ForegroundModel(model, opt).raw(view).astype(bool)
         assert np.array_equal(raw, raw_foreground(view, model, opt))
         assert np.count_nonzero(raw & halo) < 0.2 * halo.sum(), (np.count_nonzero(raw & halo), halo.sum())
         if luma:
             assert np.count_nonzero(raw & limb) > 0.9 * limb.sum()
         else:
             assert np.count_nonzero(raw & limb) < 0.7 * limb.sum(), np.count_nonzero(raw & limb, axis=0)[99:104]
-    no_halo = A.ForegroundModel(model, SilhouetteOptions(edge_fraction=0.0)).raw(view).astype(bool)
+    no_halo = FG.ForegroundModel(model, SilhouetteOptions(edge_fraction=0.0)).raw(view).astype(bool)
     assert np.count_nonzero(no_halo & halo) > 0.8 * halo.sum()   # the halo is strong enough to count
 
 
@@ -312,7 +315,7 @@ def test_foreground_tolerates_a_background_one_pixel_off(rng):
     edges[:, :2] = False                                            # np.roll's wrap-around
     for shift in (0, 1):
         opt = SilhouetteOptions(shift_px=shift)
-        fast = A.ForegroundModel(model, opt)
+        fast = FG.ForegroundModel(model, opt)
         raw = fast.raw(view).astype(bool)
         assert np.array_equal(raw, raw_foreground(view, model, opt))
         assert np.array_equal(fast.mask(view), foreground_mask(view, model, opt))
@@ -335,9 +338,9 @@ def test_distance_field_pyramid(rng):
     assert D2.shape == (60, 80)
     assert abs(float(D2[30, 40]) - float(ref[121, 161]) / 4) < 1.5
     # the band: exact inside the box, clamped outside it
-    m2, box = A.clean_roi(mask.astype(np.uint8), SilhouetteOptions(), A.SIL_BAND_PX)
-    fb = A.silhouette_frame(m2, 1, box)
-    assert float(fb.stacks[0][:, :, 0].max()) <= A.SIL_BAND_PX + 1e-3
+    m2, box = FG.clean_roi(mask.astype(np.uint8), SilhouetteOptions(), ST.SIL_BAND_PX)
+    fb = ST.silhouette_frame(m2, 1, box)
+    assert float(fb.stacks[0][:, :, 0].max()) <= ST.SIL_BAND_PX + 1e-3
 
 
 def test_silhouette_term_alone_pulls_a_displaced_pose_back(body, rng):
@@ -357,7 +360,7 @@ def test_silhouette_term_alone_pulls_a_displaced_pose_back(body, rng):
     masks = [lab > 0 for lab, _ in rend.render_all(T_true)]
     anc = A.Anchors(cams, 3, len(body.parts), cols.active, silhouette_weight=1.0, foreground=[None] * 4,
                     renderer=rend)
-    anc.load([A.silhouette_frame(m, 3) for m in masks])
+    anc.load([ST.silhouette_frame(m, 3) for m in masks])
     d = rng.normal(0, 0.1, cols.n)
     d[:3] = [0.05, -0.04, 0.03]
     pose = pm.apply(pose_true, d)
@@ -460,6 +463,6 @@ def test_flow_gate_kernel_equals_the_numpy_rounding(rng):
         v = np.clip(np.rint((uv[:, 1] + 0.5) * s - 0.5).astype(np.int64), 0, H - 1)
         off = ~keep[v, u]
         want = np.where(off, 0.0, weight)
-        n = A._gate_kernel(uv, weight, keep, float(s))
+        n = ST._gate_kernel(uv, weight, keep, float(s))
         assert n == int(off.sum()) > 0
         np.testing.assert_array_equal(weight, want)

@@ -81,7 +81,7 @@ def test_refit_recovers_a_lost_track(rec):
 
 
 def _track(rec, options):
-    from mvtrack.tracker import track
+    from mvtrack.trackrun import track
 
     sink = H._ListSink()
     track(rec.rig, rec.body, rec.frames, rec.init_T, options, sink, backgrounds=H.backgrounds(rec, "clip"),

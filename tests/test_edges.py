@@ -1,6 +1,6 @@
-"""The edge term of the tracker (issue 10 (c), mvtrack.anchors): the edge-distance field against the
-analytic distance, its rows against finite differences of its cost, and the term alone pulling a
-displaced start back toward the truth on a rendered textured scene. Off by default."""
+"""The edge term of the tracker (issue 10 (c), mvtrack.anchors, mvtrack.silterms): the edge-distance
+field against the analytic distance, its rows against finite differences of its cost, and the term
+alone pulling a displaced start back toward the truth on a rendered textured scene. Off by default."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from tracking_scenes import textured_views
 
 from mvtrack import anchors as A
 from mvtrack import equations as eq
+from mvtrack import silterms as ST
 from mvtrack.imageops import bilinear
 from mvtrack.kinematics import apply_increment, forward_kinematics, rest_pose
 
@@ -27,25 +28,25 @@ def _step_image(u_edge=100, h=240, w=320):
 
 def test_edge_distance_field_is_the_analytic_distance_up_to_the_cut():
     img = _step_image(100)
-    stacks = A.edge_stacks(img, 2)
+    stacks = ST.edge_stacks(img, 2)
     E = stacks[0][:, :, 0]
     uu = np.arange(320.0)[None, :].repeat(240, 0)
-    ref = np.minimum(np.abs(uu - 100.0), A.EDGE_CUT_PX)
+    ref = np.minimum(np.abs(uu - 100.0), ST.EDGE_CUT_PX)
     err = np.abs(E - ref)[2:-2]              # rows off the image border
     assert err.max() < 0.5, err.max()
     assert np.all(E[:, 100] == 0.0)          # zero on the edge
-    assert E.min() >= 0.0 and E.max() <= A.EDGE_CUT_PX + 1e-4
+    assert E.min() >= 0.0 and E.max() <= ST.EDGE_CUT_PX + 1e-4
     # level 1: half-size, level pixels (the edge at level-1 x = (100 + 0.5) / 2 - 0.5)
     E1 = stacks[1][:, :, 0]
     assert E1.shape == (120, 160)
     u1 = np.arange(160.0)
-    ref1 = np.minimum(np.abs(u1 - 49.75), A.EDGE_CUT_PX / 2)
+    ref1 = np.minimum(np.abs(u1 - 49.75), ST.EDGE_CUT_PX / 2)
     assert np.abs(E1[60] - ref1).max() < 1.0
     # the gradient stack: d/du of the distance, +-1 on both sides of the edge
     assert abs(float(stacks[0][120, 104, 1]) - 1.0) < 1e-3 and abs(float(stacks[0][120, 96, 1]) + 1.0) < 1e-3
     # no edge at all: flat at the cut
-    flat = A.edge_stacks(np.full((240, 320), 90, np.uint8), 1)[0]
-    assert np.all(flat[:, :, 0] == np.float32(A.EDGE_CUT_PX)) and not flat[:, :, 1:].any()
+    flat = ST.edge_stacks(np.full((240, 320), 90, np.uint8), 1)[0]
+    assert np.all(flat[:, :, 0] == np.float32(ST.EDGE_CUT_PX)) and not flat[:, :, 1:].any()
 
 
 def _project(T, pts, cam):
@@ -60,7 +61,7 @@ def test_edge_rows_match_finite_differences_of_the_cost(body, rng, monkeypatch):
     """Gradient and Gauss-Newton matrix of the edge term over all 39 parameters against numeric
     derivatives of its cost ``w sum E(proj(p))^2`` (E the field's bilinear interpolant; a disc's edge
     off to the left, no cut, Huber off: a smooth field over the body)."""
-    monkeypatch.setattr(A, "EDGE_CUT_PX", 1e4)
+    monkeypatch.setattr(ST, "EDGE_CUT_PX", 1e4)
     monkeypatch.setattr(A, "EDGE_HUBER_PX", 1e6)
     cam = ring_cameras(1)[0]
     cols = eq.Columns(body)
@@ -70,14 +71,14 @@ def test_edge_rows_match_finite_differences_of_the_cost(body, rng, monkeypatch):
     T = forward_kinematics(body, pose)
     uu, vv = np.meshgrid(np.arange(320), np.arange(240))
     img = np.where((uu + 100.0) ** 2 + (vv - 120.0) ** 2 < 130.0**2, 200, 40).astype(np.uint8)
-    frame = A.SilhouetteFrame(None, [], edges=A.edge_stacks(img, 1))
+    frame = ST.SilhouetteFrame(None, [], edges=ST.edge_stacks(img, 1))
     ps, starts = [], [0]
     for part in body.parts:
         idx = rng.integers(0, len(part.vertices), 8)
         ps.append(part.vertices[idx] * rng.uniform(0.6, 1.0, (8, 1)))
         starts.append(starts[-1] + 8)
     p = np.concatenate(ps)
-    pts = eq.PointSet(p, np.full(len(p), -A.OUTLINE_INSET_PX), np.ones(len(p)), np.array(starts, np.int64),
+    pts = eq.PointSet(p, np.full(len(p), -ST.OUTLINE_INSET_PX), np.ones(len(p)), np.array(starts, np.int64),
                       np.zeros((len(p), 2)))
     anc = A.Anchors([cam], 1, len(body.parts), cols.active, edge_weight=0.7)
     assert anc.edges_on and not anc.silhouette_on and anc.needs_colour
@@ -122,7 +123,8 @@ def test_edge_term_alone_pulls_a_displaced_start_toward_the_truth(body):
     from mvtrack.evaluate import frame_errors
     from mvtrack.render import Renderer
     from mvtrack.rig import Layout, Rig
-    from mvtrack.tracker import PoseMath, TrackOptions, track
+    from mvtrack.tracker import PoseMath, TrackOptions
+    from mvtrack.trackrun import track
 
     cams = ring_cameras(4)
     rig = Rig(fps=30.0, layout=Layout("quad", tuple(c.name for c in cams)), cameras=tuple(cams))

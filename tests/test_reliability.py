@@ -520,7 +520,7 @@ def test_a_stalled_camera_and_a_repeated_frame(tmp_path):
     from mvtrack.bench.memory import textured_views
     from mvtrack.render import Renderer
     from mvtrack.rig import load_rig
-    from mvtrack.tracker import track
+    from mvtrack.trackrun import track
 
     body = load_default_body()
     rig = load_rig(c["rig"])

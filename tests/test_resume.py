@@ -377,6 +377,7 @@ def test_the_frame_after_a_refit_or_a_jump_is_solved_from_both_starts(tmp_path, 
     without the prediction; other frames once (unless a diverged predicted solve is retried); and
     only a frame so solved twice is flagged unpredicted."""
     import mvtrack.tracker as trk
+    import mvtrack.trackrun as run
 
     rng = np.random.default_rng(5)
 
@@ -386,7 +387,7 @@ def test_the_frame_after_a_refit_or_a_jump_is_solved_from_both_starts(tmp_path, 
     cap = synth_capture(tmp_path / "noisy", 24, edit=noise, truth=False)
     solves: list = []   # per frame from the second on: the solves' starts (True: predicted)
     predict, solve = trk.motion_prediction, trk.Tracker.solve_frame
-    monkeypatch.setattr(trk, "motion_prediction", lambda *a: (solves.append([]), predict(*a))[1])
+    monkeypatch.setattr(run, "motion_prediction", lambda *a: (solves.append([]), predict(*a))[1])
     monkeypatch.setattr(trk.Tracker, "solve_frame",
                         lambda self, pose, renders, delta: (solves[-1].append(delta is not None),
                                                             solve(self, pose, renders, delta))[1])

@@ -242,7 +242,7 @@ def test_a_small_blob_next_to_the_subject_is_kept_a_far_one_is_not():
     """320x240: a body of 720 px, a 48-px foot one row below it (under the 61-px minimum blob) and
     an equal blob far away: the foot stays, the far blob and a 6-px speck next to the body go; the
     tracker's clean-up in the subject's box gives the same mask."""
-    from mvtrack.anchors import clean_roi
+    from mvtrack.foreground import clean_roi
 
     raw = np.zeros((240, 320), np.uint8)
     raw[85:161, 150:160] = 1          # body: 76 x 10 = 760 px (minus nothing)

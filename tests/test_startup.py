@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from mvtrack import body as body_mod
-from mvtrack.anchors import _read_split, backgrounds_from_video
+from mvtrack.foreground import _read_split, backgrounds_from_video
 from mvtrack.body import default_body_path, load_body, parse_body, write_body
 from mvtrack.errors import VideoError
 from mvtrack.render import _meshes_are_closed

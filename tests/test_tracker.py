@@ -15,7 +15,8 @@ from mvtrack.kinematics import apply_increment, forward_kinematics, increment_be
 from mvtrack.posefile import PoseFrame, PoseReader, PoseWriter, write_poses
 from mvtrack.render import Renderer
 from mvtrack.rig import Layout, Rig, write_rig
-from mvtrack.tracker import PoseMath, TrackOptions, Tracker, track
+from mvtrack.tracker import PoseMath, TrackOptions, Tracker
+from mvtrack.trackrun import track
 
 
 class ListSink:
@@ -136,10 +137,10 @@ def test_unrelated_frame_is_not_ok(mesh_sequence):
 
 def test_blas_runs_on_one_thread_while_tracking_and_is_restored_after(mesh_sequence):
     """BLAS threads split their sums by the threads free at the call, which the reader threads
-    change (tracker.TRACK_BLAS_THREADS): the loop runs with one, the caller's setting comes back."""
+    change (trackrun.TRACK_BLAS_THREADS): the loop runs with one, the caller's setting comes back."""
     from threadpoolctl import threadpool_info, threadpool_limits
 
-    from mvtrack.tracker import TRACK_BLAS_THREADS
+    from mvtrack.trackrun import TRACK_BLAS_THREADS
 
     body, cams, rend, Ts, video = mesh_sequence
     rig = Rig(30.0, Layout("separate"), tuple(cams))

@@ -52,7 +52,8 @@ def _best(fn, n=VIEW_REPEATS) -> float:
 
 def run(report) -> None:
     from .. import harness as H
-    from ..anchors import SIL_BAND_PX, ForegroundModel, clean_roi, silhouette_frame
+    from ..foreground import ForegroundModel, clean_roi
+    from ..silterms import SIL_BAND_PX, silhouette_frame
 
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     root = os.environ.get("MVTRACK_BENCH_DATA") or os.path.join(tempfile.gettempdir(), "mvtrack-bench-terms")

@@ -163,7 +163,7 @@ def bench_builder(body, cams, Ts, renderer):
 def bench_inprocess(body, cams, Ts, views, options):
     """(best summary, its CPU seconds)."""
     from ..rig import Layout, Rig
-    from ..tracker import track
+    from ..trackrun import track
 
     rig = Rig(30.0, Layout("separate"), tuple(cams))
     best = None

@@ -69,7 +69,7 @@ def _load_backgrounds(sub, paths, background: tuple, stop=None):
         from .fit_init import _backgrounds
 
         return _backgrounds(sub, paths, background)
-    from ..anchors import backgrounds_from_video
+    from ..foreground import backgrounds_from_video
 
     out = backgrounds_from_video(sub, paths, stop=stop)
     if stop is None or not stop.is_set():
@@ -84,7 +84,7 @@ def _background_job(sub, paths, background: tuple) -> _Job:
     if background:
         from . import fit_init  # noqa: F401
     else:
-        from .. import anchors  # noqa: F401
+        from .. import foreground  # noqa: F401
     return _Job(_load_backgrounds, sub, paths, background)
 
 
@@ -194,7 +194,8 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
     from ..body import load_body
     from ..errors import InputError
     from ..posefile import PoseReader, PoseWriter
-    from ..tracker import TrackOptions, track
+    from ..tracker import TrackOptions
+    from ..trackrun import track
     from ..video import open_video
 
     marks.append(("imports", time.perf_counter()))
