@@ -232,6 +232,7 @@ class PoseWriter:
         self._close = False
         self._sync = False
         self._n = 0
+        self._append = bool(append)
         self.fsync_every = fsync_every
         if isinstance(dst, (str, os.PathLike)) and os.fspath(dst) == "-":
             self.fh: IO[str] = sys.stdout
@@ -283,6 +284,10 @@ class PoseWriter:
         else:  # the error in flight is the one to report (a full disk fails the close too)
             with contextlib.suppress(MvtrackError):
                 self.close()
+            if self._close and self._sync and self._n == 0 and not self._append:
+                # an error before the first line (bad input found while setting up): no empty file is left
+                with contextlib.suppress(OSError):
+                    os.remove(self.name)
 
 
 def write_poses(frames, path: str | os.PathLike) -> None:

@@ -75,6 +75,25 @@ def test_writer_streams_and_appends(body, rng, tmp_path):
     assert parse_pose_line(buf.getvalue().strip()).frame == 3
 
 
+def test_an_error_before_the_first_line_leaves_no_empty_file(body, rng, tmp_path):
+    """An error while setting up (bad input found after the output was opened) removes the empty new
+    file; lines already written, and a file being appended to, stay."""
+    frames = _frames(body, rng, 2)
+    with pytest.raises(ValueError):
+        with PoseWriter(tmp_path / "e.jsonl"):
+            raise ValueError("bad input")
+    assert not (tmp_path / "e.jsonl").exists()
+    with pytest.raises(ValueError):
+        with PoseWriter(tmp_path / "one.jsonl") as w:
+            w.write(frames[0])
+            raise ValueError("bad input")
+    assert [f.frame for f in read_poses(tmp_path / "one.jsonl")] == [0]
+    with pytest.raises(ValueError):
+        with PoseWriter(tmp_path / "one.jsonl", append=True):
+            raise ValueError("bad input")
+    assert [f.frame for f in read_poses(tmp_path / "one.jsonl")] == [0]
+
+
 def test_missing_part_named(body, rng):
     f = _frames(body, rng, 1)[0]
     del f.parts["head"]
