@@ -56,25 +56,37 @@ def to_grey(view: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
 
 
 class Undistorter:
-    """Undistortion of one camera's views onto the same ``K`` without distortion.
+    """Undistortion of one camera's views onto the same ``K`` without distortion, optionally halved.
 
-    The maps come from ``cv2.initUndistortRectifyMap`` with the new camera
-    matrix equal to ``K``; :attr:`camera` is the pinhole camera of the output
-    (``dist`` zero). A camera without distortion passes images through.
+    ``level`` > 0 first halves the view that many times (:func:`half`, the pyramid's own step), so
+    the output is the view of :func:`level_camera` (``K`` scaled as :meth:`Camera.scaled`, the
+    distortion coefficients unchanged: they act on normalised coordinates), then undistorts it.
+    The maps come from ``cv2.initUndistortRectifyMap`` with the new camera matrix equal to that
+    ``K``; :attr:`camera` is the pinhole camera of the output (``dist`` zero). A camera without
+    distortion at level 0 passes images through (:attr:`identity`).
     """
 
-    def __init__(self, camera: Camera):
+    def __init__(self, camera: Camera, level: int = 0):
+        if int(level) != level or level < 0:
+            raise ValueError(f"level: expected a non-negative integer, got {level!r}")
         self.source = camera
-        self.camera = camera.replace(dist=np.zeros(5))
-        self.identity = not camera.has_distortion
-        if not self.identity:
+        self.level = int(level)
+        src = level_camera(camera, self.level)
+        self.camera = src.replace(dist=np.zeros(5))
+        self._remap = camera.has_distortion
+        self.identity = not self._remap and self.level == 0
+        if self._remap:
             self.map1, self.map2 = cv2.initUndistortRectifyMap(
-                np.asarray(camera.K, float), np.asarray(camera.dist, float), None,
-                np.asarray(camera.K, float), camera.size, cv2.CV_16SC2)
+                np.asarray(src.K, float), np.asarray(src.dist, float), None,
+                np.asarray(src.K, float), src.size, cv2.CV_16SC2)
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
-        """(H, W[, C]) -> the undistorted image of the same shape and dtype."""
+        """(H, W[, C]) of the source camera -> the undistorted (h, w[, C]) of :attr:`camera`, same dtype."""
         if self.identity:
+            return image
+        for _ in range(self.level):
+            image = half(image)
+        if not self._remap:
             return image
         return cv2.remap(image, self.map1, self.map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 

@@ -42,7 +42,7 @@ from . import equations as eq
 from .body import Body
 from .camera import Camera
 from .errors import InputError
-from .imageops import Undistorter, gradient_stack, half, level_camera, max_levels, to_grey
+from .imageops import MIN_LEVEL_SIDE, Undistorter, gradient_stack, half, level_camera, max_levels, to_grey
 from .kinematics import Pose, increment_between, pose_from_world
 from .solver import SolverOptions, check_system, solve_increment
 
@@ -180,6 +180,9 @@ class TrackOptions:
             Motion JPEG repeats a static background's artefacts; there the tolerance measured worse
             (docs/robustness.md, Session 12). ``mvtrack track`` sets it from the video's codec
             (:attr:`mvtrack.video.VideoSource.intra_only`).
+        downscale: halve the views this many times before tracking (0: full resolution): the whole
+            tracker (renders, masks, pyramids, re-fits) works on the halved views and their cameras
+            (:class:`mvtrack.imageops.Undistorter`); for large views, several times faster.
         fill_holes: learn the background behind the subject where it leaves a background hole
             (:mod:`mvtrack.holefill`; on by default since session 8: without a background clip it
             lowered the harness recordings' errors and took the 3000-frame sequence from 33.8 to
@@ -215,12 +218,15 @@ class TrackOptions:
     lossy_video: bool = True
     inter_frame_video: bool = True
     fill_holes: bool = True
+    downscale: int = 0
 
     def __post_init__(self):
         if self.iterations < 1:
             raise InputError(f"iterations: expected at least 1, got {self.iterations}")
         if self.levels < 1:
             raise InputError(f"levels: expected at least 1, got {self.levels}")
+        if not (isinstance(self.downscale, int) and self.downscale >= 0):
+            raise InputError(f"downscale: expected a non-negative integer, got {self.downscale!r}")
         if self.robust not in eq.ROBUST_KINDS:
             raise InputError(f"robust: expected one of {', '.join(eq.ROBUST_KINDS)}, got {self.robust!r}")
         for name in ("silhouette_weight", "template_weight", "edge_weight"):
@@ -383,7 +389,12 @@ class Tracker:
                  backgrounds=None):
         self.body = body
         self.options = options
-        self.undistort = [Undistorter(c) for c in cameras]
+        for c in cameras:
+            w, h = c.size
+            if min(w, h) >> options.downscale < MIN_LEVEL_SIDE:
+                raise InputError(f"camera {c.name}: views of {w}x{h} cannot be halved {options.downscale} "
+                                 f"times (downscale; at least {MIN_LEVEL_SIDE} pixels a side must remain)")
+        self.undistort = [Undistorter(c, options.downscale) for c in cameras]
         self.cameras = [u.camera for u in self.undistort]
         for c in self.cameras:
             if abs(float(c.K[0, 1])) > 1e-9:

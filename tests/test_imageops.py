@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 
 from mvtrack.camera import Camera
 from mvtrack.imageops import (Undistorter, bilinear, build_pyramid, gradients, half, level_camera,
@@ -79,6 +80,36 @@ def test_undistorter_removes_distortion():
     # without distortion the image passes through
     plain = Undistorter(cam.replace(dist=np.zeros(5)))
     assert plain(raw) is raw
+
+
+def test_undistorter_halves_then_undistorts_onto_the_level_camera():
+    """``level`` halves the view first (the pyramid's step) and undistorts it onto the level's pinhole
+    camera: a pattern on the full view's pinhole grid comes out on the level camera's grid."""
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    cam = Camera("c", (640, 480), K=K, dist=np.array([-0.25, 0.08, 0.001, -0.0015, 0.0]))
+
+    def f(u, v):  # smooth pattern on the full camera's undistorted pixel grid
+        return 128 + 60 * np.sin(u / 23.0) * np.cos(v / 29.0)
+
+    uu, vv = np.meshgrid(np.arange(640.0), np.arange(480.0))
+    pts = np.stack([uu.ravel(), vv.ravel()], 1).reshape(-1, 1, 2)
+    und_pts = cv2.undistortPoints(pts, K, cam.dist, P=K).reshape(-1, 2)
+    raw = f(und_pts[:, 0], und_pts[:, 1]).reshape(480, 640).astype(np.float32)
+    for lens in (cam, cam.replace(dist=np.zeros(5))):
+        src = raw if lens.has_distortion else f(uu, vv).astype(np.float32)
+        und = Undistorter(lens, 1)
+        assert not und.identity and not und.camera.has_distortion
+        assert und.camera.size == (320, 240) and np.allclose(und.camera.K, level_camera(cam, 1).K)
+        out = und(src)
+        assert out.shape == (240, 320) and out.dtype == np.float32
+        u1, v1 = np.meshgrid(np.arange(320.0), np.arange(240.0))
+        expect = f(2 * (u1 + 0.5) - 0.5, 2 * (v1 + 0.5) - 0.5)     # the level pixel's centre on the full grid
+        inner = (slice(20, -20), slice(25, -25))
+        assert np.abs(out - expect)[inner].max() < 2.0
+        colour = und(np.repeat(src[:, :, None], 3, axis=2).astype(np.uint8))
+        assert colour.shape == (240, 320, 3) and colour.dtype == np.uint8
+    with pytest.raises(ValueError, match="level: expected a non-negative integer, got -1"):
+        Undistorter(cam, -1)
 
 
 def test_bilinear_sampler():

@@ -124,6 +124,27 @@ def test_sequence_of_the_39_parameter_body(mesh_sequence):
     assert s["joint_mean_mm"] < 10 and s["joint_max_mm"] < 60 and s["lost_frames"] == 0
 
 
+def test_downscale_tracks_the_halved_views_on_their_cameras(mesh_sequence):
+    """``downscale=1``: the tracker renders, pyramids and solves on the halved views (160x120 here) with
+    the halved cameras, and the poses stay those of the full-size views within a few mm."""
+    body, cams, rend, Ts, video = mesh_sequence
+    rig = Rig(30.0, Layout("separate"), tuple(cams))
+    sink = ListSink()
+    summary = track(rig, body, video, Ts[0], TrackOptions(downscale=1), sink)
+    assert summary.frames == 40 and summary.status_counts == {"ok": 40}
+    truth = [PoseFrame.from_T(i, 0.0, "ok", body, T) for i, T in enumerate(Ts)]
+    s = evaluate(body, sink.frames, truth).summary()
+    assert s["joint_mean_mm"] < 10 and s["lost_frames"] == 0
+    tr = Tracker(body, cams, TrackOptions(downscale=1))
+    assert [c.size for c in tr.cameras] == [(160, 120)] * len(cams)
+    np.testing.assert_allclose(tr.cameras[0].K[0, 0], cams[0].K[0, 0] / 2)
+    from mvtrack.errors import InputError
+    with pytest.raises(InputError, match="cannot be halved 4 times"):
+        Tracker(body, cams, TrackOptions(downscale=4))
+    with pytest.raises(InputError, match="downscale: expected a non-negative integer, got -1"):
+        TrackOptions(downscale=-1)
+
+
 def test_unrelated_frame_is_not_ok(mesh_sequence):
     body, cams, rend, Ts, video = mesh_sequence
     rig = Rig(30.0, Layout("separate"), tuple(cams))

@@ -125,6 +125,9 @@ def _warm_up(body, cameras, T, backend: str) -> None:
 @click.option("--iterations", type=click.IntRange(min=1), default=None,
               help="Gauss-Newton iterations per pyramid level [default: 3].")
 @click.option("--levels", type=click.IntRange(min=1), default=None, help="Pyramid levels [default: 3].")
+@click.option("--downscale", type=click.IntRange(min=0, max=8), default=None,
+              help="Halve the views this many times before tracking (large views: several times faster; "
+                   "0 = full resolution) [default: 0].")
 @click.option("--robust", type=click.Choice(["huber", "tukey", "none"]), default=None,
               help="Robust weights of the equations [default: huber].")
 @click.option("--predict/--no-predict", default=None,
@@ -163,7 +166,7 @@ def _warm_up(body, cameras, T, backend: str) -> None:
               help="Continue an interrupted run: keep the complete frames of the output (-o), append the "
                    "rest (same result as an uninterrupted run with the same options).")
 def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, frames, iterations, levels,
-              robust, predict, joint_limits, visibility, silhouette, silhouette_weight, template, template_weight,
+              downscale, robust, predict, joint_limits, visibility, silhouette, silhouette_weight, template, template_weight,
               edges, edge_weight, refit, fill_holes, background, backend, resume):
     """Track the body through the VIDEO(s) of the RIG from an initial pose.
 
@@ -200,7 +203,7 @@ def track_cmd(rig_path, videos, body_path, init_path, output, cameras, start, fr
 
     marks.append(("imports", time.perf_counter()))
     opts = TrackOptions(backend=backend)
-    changes = {k: v for k, v in dict(iterations=iterations, levels=levels, robust=robust, predict=predict,
+    changes = {k: v for k, v in dict(iterations=iterations, levels=levels, downscale=downscale, robust=robust, predict=predict,
                                       joint_limits=joint_limits, visibility=visibility, silhouette=silhouette,
                                       silhouette_weight=silhouette_weight, template=template,
                                       template_weight=template_weight, edges=edges, edge_weight=edge_weight,
