@@ -21,7 +21,7 @@ project's own renderer and back-projected). Tables:
   :mod:`mvtrack.body`, as from the second run on) and with an empty mesh cache;
 * large views: the whole process on ``mvtrack simulate``'s punch seen by 6 views of
   640x480 (one MJPG video each, no clip: the first-frame backgrounds and the hole
-  filling in use), with its accuracy.
+  filling in use), with its accuracy, and once more with the views halved (``--downscale``).
 
 ``MVTRACK_BENCH_BASELINE=DIR`` (a source tree, e.g. a ``git worktree`` of an
 older commit) also runs the process rows with that tree's code, interleaved with
@@ -296,6 +296,8 @@ def run(report) -> None:
 LARGE_CAMERAS = 6
 LARGE_SIZE = "640x480"
 LARGE_FRAMES = 60
+#: ... and this tree once more with the views halved this many times (``mvtrack track --downscale``).
+LARGE_DOWNSCALE = 1
 
 
 def _large_views_table(report) -> None:
@@ -320,9 +322,11 @@ def _large_views_table(report) -> None:
         base = [os.path.join(rec, "rig.yaml"), *videos, "--body", os.path.join(rec, "body.yaml"),
                 "--init", os.path.join(rec, "init.jsonl")]
         load = os.getloadavg()[0]
-        for name, tree in trees:   # one run each (a minute apiece); the trees one after the other
-            out = os.path.join(tmp, f"poses_{tree is None}.jsonl")
-            wall, cpu, err = _run_process(base + ["-o", out], tree=tree)
+        runs = [(name, tree, []) for name, tree in trees] + [(f"this tree, --downscale {LARGE_DOWNSCALE}", None,
+                                                              ["--downscale", str(LARGE_DOWNSCALE)])]
+        for k, (name, tree, extra) in enumerate(runs):   # one run each (a minute apiece), one after the other
+            out = os.path.join(tmp, f"poses_{k}.jsonl")
+            wall, cpu, err = _run_process(base + extra + ["-o", out], tree=tree)
             s, (kf, rf, nref) = _accuracy_and_costs(body, out, truth)
             rows.append([name, LARGE_FRAMES, wall, LARGE_FRAMES / wall, LARGE_FRAMES / cpu,
                          startup_split(err).get("total", ""), kf, rf, nref, s["joint_mean_mm"],
