@@ -33,7 +33,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numba import njit
@@ -61,6 +61,14 @@ MAX_STEP_ROT = 0.35
 MAX_STEP_TRANS = 0.15
 #: Stop iterating at a level when the step is below this (rad, or m).
 CONVERGED_STEP = 2e-4
+#: The template term is on by default (``TrackOptions.template`` None) at this frame rate or more.
+#: Measured with the re-fits (docs/robustness.md, Session 15): on the 56 harness runs (punches, kicks,
+#: spins, a cartwheel at 60-120 frames/s, lossless and lossy) it took the mean joint error from 14.64
+#: to 13.56 mm; on pitches at 30 frames/s, where the hand moves half a metre a frame, it measured
+#: worse in three of four runs (the shipped sample 15.8 -> 34.0 mm; the harness's pitch30 8.6 ->
+#: 13.1), and on the same pitch at 60 frames/s the same (5.30 -> 5.24). (Between 30 and 60 frames/s
+#: nothing was measured: 50, the PAL rate, counts as fast.)
+TEMPLATE_MIN_FPS = 50.0
 #: Soft joint limits: largest rotation (rad) of a part relative to its parent, by part name
 #: prefix (the default body's parts; other bodies' parts are unlimited).
 JOINT_MAX_ANGLE = {"head": np.deg2rad(90), "chest": np.deg2rad(75), "waist": np.deg2rad(75),
@@ -157,7 +165,10 @@ class TrackOptions:
         silhouette: the silhouette term (:mod:`mvtrack.anchors`; needs background models).
         silhouette_weight: information of one model outline point relative to an
             average flow point of the same iteration.
-        template: the template term (each part's appearance at the last key frame).
+        template: the template term (each part's appearance at the last key frame); None (the
+            default): on when the rig's frame rate is at least :data:`TEMPLATE_MIN_FPS`
+            (:func:`resolve_template`, applied by :func:`mvtrack.trackrun.track`; a :class:`Tracker`
+            made directly takes None as off).
         template_weight: weight of a template point relative to a flow point.
         refit: key-frame re-fits (:mod:`mvtrack.keyframes`) when the silhouettes
             degrade or a frame is not ok; a successful re-fit recovers a lost track.
@@ -210,7 +221,7 @@ class TrackOptions:
     # absolute terms and key frames (issue 10; mvtrack.anchors, mvtrack.keyframes)
     silhouette: bool = False
     silhouette_weight: float = 1.0
-    template: bool = False
+    template: bool | None = None
     template_weight: float = 0.5
     refit: bool = True
     edges: bool = False
@@ -232,6 +243,14 @@ class TrackOptions:
         for name in ("silhouette_weight", "template_weight", "edge_weight"):
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name}: expected a non-negative weight, got {getattr(self, name)}")
+
+
+def resolve_template(options: TrackOptions, fps: float) -> TrackOptions:
+    """``options`` with ``template`` decided: as given, or (None) on at :data:`TEMPLATE_MIN_FPS`
+    frames/s or more."""
+    if options.template is not None:
+        return options
+    return replace(options, template=bool(float(fps) >= TEMPLATE_MIN_FPS))
 
 
 @dataclass
@@ -432,7 +451,7 @@ class Tracker:
         self.stale: set[int] = set()
         #: the absolute terms (issue 10), None when all are off
         self.anchors = None
-        if options.silhouette or options.template or options.refit or options.edges:
+        if options.silhouette or bool(options.template) or options.refit or options.edges:
             from .anchors import Anchors, CachedRenderer
             from .foreground import foreground_models
             from .silhouette import INTER_FRAME_SHIFT_PX, SilhouetteOptions

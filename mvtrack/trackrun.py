@@ -33,7 +33,7 @@ from .posefile import PoseFrame
 from .resume import as_written
 from .tracker import (LOST_RESIDUAL_FLOOR, LOST_RESIDUAL_RATIO, RESIDUAL_HISTORY, SOLVE_BOTH_AFTER, STATUS_DIVERGED,
                       STATUS_LOST, STATUS_OK, FrameResult, Tracker, TrackOptions, better_solve, motion_prediction,
-                      next_loss_state, pose_jump, written_status)
+                      next_loss_state, pose_jump, resolve_template, written_status)
 
 log = logging.getLogger(__name__)
 
@@ -188,8 +188,12 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
     init_T = np.asarray(init_T, float)
     if init_T.shape != (len(body.parts), 4, 4):
         raise InputError(f"initial pose: expected {len(body.parts)} parts, got {init_T.shape[0]}")
-    tracker = Tracker(body, rig.cameras, options, renderer, backgrounds)
     fps = float(rig.fps)
+    if options.template is None:
+        options = resolve_template(options, fps)
+        log.info("track: the template term %s (%g frames/s; --template/--no-template decide)",
+                 "on" if options.template else "off", fps)
+    tracker = Tracker(body, rig.cameras, options, renderer, backgrounds)
     if tracker.anchors is not None and tracker.anchors.masks_on:
         from .keyframes import KeyFrames
 

@@ -392,7 +392,8 @@ def test_the_frame_after_a_refit_or_a_jump_is_solved_from_both_starts(tmp_path, 
                         lambda self, pose, renders, delta: (solves[-1].append(delta is not None),
                                                             solve(self, pose, renders, delta))[1])
     out = tmp_path / "poses.jsonl"
-    assert CliRunner().invoke(main, ["-q", *track_args(cap, out)]).exit_code == 0
+    # (without the template term: with it, this capture's noise makes no pose jump after the loss)
+    assert CliRunner().invoke(main, ["-q", *track_args(cap, out, "--no-template")]).exit_code == 0
     rows = lines_of(out)
     assert len(solves) == len(rows) - 1
     after = [k for k in range(2, len(rows)) if trk.SOLVE_BOTH_AFTER & set(rows[k - 1]["flags"])]

@@ -126,11 +126,13 @@ def test_sequence_of_the_39_parameter_body(mesh_sequence):
 
 def test_downscale_tracks_the_halved_views_on_their_cameras(mesh_sequence):
     """``downscale=1``: the tracker renders, pyramids and solves on the halved views (160x120 here) with
-    the halved cameras, and the poses stay those of the full-size views within a few mm."""
+    the halved cameras, and the poses stay those of the full-size views within a few mm. (Without the
+    template term: on views this small, its coarsest level 40x30, it measured worse, 10.3 against 4.3
+    mm; docs/robustness.md, Session 15.)"""
     body, cams, rend, Ts, video = mesh_sequence
     rig = Rig(30.0, Layout("separate"), tuple(cams))
     sink = ListSink()
-    summary = track(rig, body, video, Ts[0], TrackOptions(downscale=1), sink)
+    summary = track(rig, body, video, Ts[0], TrackOptions(downscale=1, template=False), sink)
     assert summary.frames == 40 and summary.status_counts == {"ok": 40}
     truth = [PoseFrame.from_T(i, 0.0, "ok", body, T) for i, T in enumerate(Ts)]
     s = evaluate(body, sink.frames, truth).summary()
@@ -143,6 +145,23 @@ def test_downscale_tracks_the_halved_views_on_their_cameras(mesh_sequence):
         Tracker(body, cams, TrackOptions(downscale=4))
     with pytest.raises(InputError, match="downscale: expected a non-negative integer, got -1"):
         TrackOptions(downscale=-1)
+
+
+@pytest.mark.parametrize("fps, given, on", [(30.0, None, False), (60.0, None, True), (50.0, None, True),
+                                            (30.0, True, True), (120.0, False, False)])
+def test_the_template_term_is_on_by_default_at_fast_frame_rates(mesh_sequence, fps, given, on):
+    """TrackOptions.template None: the template term at TEMPLATE_MIN_FPS frames/s or more (where it
+    measured better), off below (the 30 fps pitches measured worse); given, as given."""
+    from mvtrack.tracker import TEMPLATE_MIN_FPS, resolve_template
+
+    assert TrackOptions().template is None
+    assert resolve_template(TrackOptions(template=given), fps).template is on
+    body, cams, rend, Ts, video = mesh_sequence
+    sink = ListSink()
+    track(Rig(fps, Layout("separate"), tuple(cams)), body, video[:4], Ts[0], TrackOptions(template=given), sink,
+          renderer=rend)
+    assert all(("template" in f.extra.get("terms", {})) is on for f in sink.frames[1:])
+    assert 30.0 < TEMPLATE_MIN_FPS <= 60.0
 
 
 def test_unrelated_frame_is_not_ok(mesh_sequence):
@@ -259,8 +278,13 @@ def test_paper_3_2_single_view_error_is_3x_the_two_view_error():
     Ts = [forward_kinematics(body, p) for p in poses]
     cams = [_cam("cam1", (4.0, 0.0, 1.5)), _cam("cam2", (0.3, -4.0, 1.4))]
     video = [textured_views(Renderer(body, cams, backend="numba"), body, T, cams) for T in Ts]
-    _, one = _track_eval(body, cams[:1], Ts, [v[:1] for v in video], fps)
-    _, two = _track_eval(body, cams, Ts, video, fps)
+    # the paper's flow equations: without the template term (on by default at 50 frames/s or more; this
+    # motion is at 30), whose appearance registered
+    # at the first frame anchors some of the depth a single view does not see (one view 0.67 mm at the
+    # hand, two 0.26 mm with it)
+    paper = TrackOptions(template=False)
+    _, one = _track_eval(body, cams[:1], Ts, [v[:1] for v in video], fps, paper)
+    _, two = _track_eval(body, cams, Ts, video, fps, paper)
     assert two["joint_mean_mm"] < 5 and two["lost_frames"] == 0
     assert one["joint_mean_mm"] >= 3 * two["joint_mean_mm"]
     assert one["marker_mean_mm"] >= 3 * two["marker_mean_mm"]

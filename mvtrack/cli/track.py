@@ -126,7 +126,7 @@ def _warm_up(body, cameras, T, backend: str) -> None:
               help="Gauss-Newton iterations per pyramid level [default: 3].")
 @click.option("--levels", type=click.IntRange(min=1), default=None, help="Pyramid levels [default: 3].")
 @click.option("--downscale", type=click.IntRange(min=0, max=8), default=None,
-              help="Halve the views this many times before tracking (large views: several times faster; "
+              help="Halve the views this many times before tracking (large views: 1.4-1.8x faster at 1; "
                    "0 = full resolution) [default: 0].")
 @click.option("--robust", type=click.Choice(["huber", "tukey", "none"]), default=None,
               help="Robust weights of the equations [default: huber].")
@@ -142,7 +142,8 @@ def _warm_up(body, cameras, T, backend: str) -> None:
 @click.option("--silhouette-weight", type=click.FloatRange(min=0.0, max=1e6), default=None,
               help="Information of an outline point relative to an average flow point.")
 @click.option("--template/--no-template", default=None,
-              help="Template term: each part's appearance at the last trusted key frame [default: see README].")
+              help="Template term: each part's appearance at the last trusted key frame [default: on at 50 "
+                   "frames/s or more, off below].")
 @click.option("--template-weight", type=click.FloatRange(min=0.0, max=1e6), default=None,
               help="Weight of a template point relative to a flow point.")
 @click.option("--edges/--no-edges", default=None,
