@@ -63,8 +63,8 @@ MAX_STEP_TRANS = 0.15
 CONVERGED_STEP = 2e-4
 #: The template term is on by default (``TrackOptions.template`` None) at this frame rate or more.
 #: Measured with the re-fits (docs/robustness.md, Session 15): on the 56 harness runs (punches, kicks,
-#: spins, a cartwheel at 60-120 frames/s, lossless and lossy) it took the mean joint error from 14.64
-#: to 13.56 mm; on pitches at 30 frames/s, where the hand moves half a metre a frame, it measured
+#: spins, a cartwheel at 60-120 frames/s, lossless and lossy; a walk at 30) it took the mean joint
+#: error from 14.64 to 13.56 mm (13.62 at this rule, the walk without it); on pitches at 30 frames/s, where the hand moves half a metre a frame, it measured
 #: worse in three of four runs (the shipped sample 15.8 -> 34.0 mm; the harness's pitch30 8.6 ->
 #: 13.1), and on the same pitch at 60 frames/s the same (5.30 -> 5.24). (Between 30 and 60 frames/s
 #: nothing was measured: 50, the PAL rate, counts as fast.)
@@ -193,7 +193,7 @@ class TrackOptions:
             (:attr:`mvtrack.video.VideoSource.intra_only`).
         downscale: halve the views this many times before tracking (0: full resolution): the whole
             tracker (renders, masks, pyramids, re-fits) works on the halved views and their cameras
-            (:class:`mvtrack.imageops.Undistorter`); for large views, several times faster.
+            (:class:`mvtrack.imageops.Undistorter`); 6 views of 640x480 at 1: 1.4-1.8x faster.
         fill_holes: learn the background behind the subject where it leaves a background hole
             (:mod:`mvtrack.holefill`; on by default since session 8: without a background clip it
             lowered the harness recordings' errors and took the 3000-frame sequence from 33.8 to
