@@ -191,7 +191,7 @@ def clean_roi(raw: np.ndarray, options: SilhouetteOptions = SilhouetteOptions(),
     Kernel sizes and blob areas are those of the whole image. Returns (mask (H, W) bool,
     box (y0, y1, x0, x1) grown by ``margin`` or None when nothing is foreground).
     """
-    from .silhouette import _kernel, keep_blobs
+    from .silhouette import clean_region
 
     H, W = raw.shape
     pad = 8
@@ -200,22 +200,7 @@ def clean_roi(raw: np.ndarray, options: SilhouetteOptions = SilhouetteOptions(),
     if box is None:
         return out, None
     y0, y1, x0, x1 = box
-    m = np.ascontiguousarray(raw[y0:y1, x0:x1], np.uint8)
-    ko = _kernel(options.open_px, H)
-    if ko is not None:
-        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, ko)
-    kc = _kernel(options.close_px, H)
-    if kc is not None:
-        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, kc)
-    m = keep_blobs(m, options, H, W)
-    inv = (1 - m).astype(np.uint8)
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(inv, connectivity=4)
-    if n > 1:
-        bx, by, bw, bh, area = (stats[:, i] for i in range(5))
-        inner = (bx > 0) & (by > 0) & (bx + bw < m.shape[1]) & (by + bh < m.shape[0])
-        small = inner & (area < options.hole_frac * H * W)
-        small[0] = False
-        m = m | small[lab].astype(np.uint8)
+    m = clean_region(np.ascontiguousarray(raw[y0:y1, x0:x1], np.uint8), options, H, W)
     out[y0:y1, x0:x1] = m > 0
     return out, box
 

@@ -407,6 +407,13 @@ def clean_mask(mask: np.ndarray, options: SilhouetteOptions = SilhouetteOptions(
     """Morphology on a raw mask: open, close, drop small blobs, fill small holes."""
     m = np.asarray(mask, np.uint8)
     H, W = m.shape
+    return clean_region(m, options, H, W).astype(bool)
+
+
+def clean_region(m: np.ndarray, options: SilhouetteOptions, H: int, W: int) -> np.ndarray:
+    """:func:`clean_mask`'s steps on ``m`` (h, w) uint8, a region of an (H, W) view (all of it, or the
+    subject's box): kernel sizes and blob and hole areas are those of the view; a hole is a background
+    component that does not touch the region's border. Returns (h, w) uint8."""
     ko = _kernel(options.open_px, H)
     if ko is not None:
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, ko)
@@ -419,11 +426,11 @@ def clean_mask(mask: np.ndarray, options: SilhouetteOptions = SilhouetteOptions(
     n, lab, stats, _ = cv2.connectedComponentsWithStats(inv, connectivity=4)
     if n > 1:
         x, y, w, h, area = (stats[:, i] for i in range(5))
-        inner = (x > 0) & (y > 0) & (x + w < W) & (y + h < H)
+        inner = (x > 0) & (y > 0) & (x + w < m.shape[1]) & (y + h < m.shape[0])
         small = inner & (area < options.hole_frac * H * W)
         small[0] = False
         m = m | small[lab].astype(np.uint8)
-    return m.astype(bool)
+    return m
 
 
 def foreground_mask(frame: np.ndarray, background: Background,
