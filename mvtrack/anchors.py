@@ -109,6 +109,24 @@ TEMPLATE_ROBUST_K = 1.345
 EDGE_HUBER_PX = 1.0
 
 
+@njit(cache=True, nogil=True)
+def abs_median(r: np.ndarray) -> float:
+    """Median of ``|r|`` over the finite entries of ``r`` (N,), NaN when there are none.
+
+    The value of ``np.median(np.abs(r)[np.isfinite(r)])`` bit for bit (tested), without its
+    temporaries; ``r`` is overwritten (a scratch copy).
+    """
+    m = 0
+    for i in range(r.size):
+        x = r[i]
+        if np.isfinite(x):
+            r[m] = abs(x)
+            m += 1
+    if m == 0:
+        return np.nan
+    return np.median(r[:m])
+
+
 # ---------------------------------------------------------------------------
 # model points: the visible template points
 
@@ -565,10 +583,9 @@ class Anchors:
         r = [self._resid[("t", vi)][:per[lev].n] for vi, per in enumerate(self.tmpl_pts)
              if vi not in self.skip and per[lev].n]
         if r:
-            r = np.abs(np.concatenate(r))
-            r = r[np.isfinite(r)]
-            if r.size:
-                c = TEMPLATE_ROBUST_K * max(MAD_TO_SIGMA * float(np.median(r)), TEMPLATE_MIN_SIGMA)
+            med = float(abs_median(np.concatenate(r)))   # (a new array: the kernel's scratch)
+            if np.isfinite(med):
+                c = TEMPLATE_ROBUST_K * max(MAD_TO_SIGMA * med, TEMPLATE_MIN_SIGMA)
                 for k in range(lev + 1):
                     self.tmpl_c[k] = c
         if not do_matrix or n == 0:

@@ -25,7 +25,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_factor, cho_solve
+from scipy.linalg import LinAlgError
+from scipy.linalg.lapack import dpotrf, dpotrs
 
 #: Marquardt damping: fraction of each diagonal entry added to it.
 LM_LAMBDA = 1e-3
@@ -100,6 +101,26 @@ def _scaled_cond(A: np.ndarray) -> float:
     return float(ev[-1] / ev[0])
 
 
+def _cholesky_solve(A: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """(n,) solution of the symmetric positive definite system ``A x = g`` (A (n, n)).
+
+    LAPACK's potrf and potrs as ``scipy.linalg.cho_solve(cho_factor(A), g)`` calls them (the same
+    values bit for bit) without their argument checks, which cost as much as the solve at n = 39.
+
+    Raises:
+        LinAlgError: ``A`` is not positive definite.
+    """
+    c, info = dpotrf(A, lower=False, clean=False, overwrite_a=False)
+    if info > 0:
+        raise LinAlgError(f"{info}-th leading minor not positive definite")
+    if info < 0:
+        raise ValueError(f"LAPACK potrf: illegal value in argument {-info}")
+    x, info = dpotrs(c, g, lower=False, overwrite_b=False)
+    if info != 0:
+        raise ValueError(f"LAPACK potrs: illegal value in argument {-info}")
+    return x
+
+
 def solve_increment(H: np.ndarray, g: np.ndarray, is_trans: np.ndarray,
                     options: SolverOptions = SolverOptions(), check: bool = False,
                     extra_damping: float = 0.0) -> Solution:
@@ -130,7 +151,7 @@ def solve_increment(H: np.ndarray, g: np.ndarray, is_trans: np.ndarray,
     A = H.copy()
     A[np.diag_indices(n)] += (options.lm_lambda + extra_damping) * d + mu
     try:
-        delta = cho_solve(cho_factor(A, check_finite=False), g, check_finite=False)
+        delta = _cholesky_solve(A, g)
     except LinAlgError:
         return Solution(np.zeros(n), False, n_observed=n_obs, flags=flags + ["singular"])
     if not np.all(np.isfinite(delta)):

@@ -321,6 +321,48 @@ def _fk_kernel(R_local, t_root, parent, offsets, out):
                                 + out[p, a, 2] * offsets[j, 2] + out[p, a, 3])
 
 
+@njit(cache=True, nogil=True)
+def part_robust_scales(r, part, P, k, mad_to_sigma, min_sigma):
+    """(P,) robust thresholds ``k * max(mad_to_sigma * median|r|, min_sigma)`` of each part's residuals.
+
+    Args:
+        r: (N,) residuals (non-finite ones are left out).
+        part: (N,) int part of each residual.
+        P: number of parts; a part without residuals gets ``k * min_sigma``.
+
+    The values of the numpy formulation bit for bit (tested): one sort of the keys
+    ``part * 1e4 + min(|r|, 9999)`` and each part's middle key less ``part * 1e4``; here each part's
+    middle value is selected on its own (the key's rounding is monotonic, so the middle key is the
+    middle value's key).
+    """
+    counts = np.zeros(P, np.int64)
+    for i in range(r.size):
+        if np.isfinite(r[i]):
+            counts[part[i]] += 1
+    starts = np.zeros(P + 1, np.int64)
+    for j in range(P):
+        starts[j + 1] = starts[j] + counts[j]
+    vals = np.empty(starts[P])
+    fill = starts[:P].copy()
+    for i in range(r.size):
+        x = r[i]
+        if np.isfinite(x):
+            j = part[i]
+            vals[fill[j]] = min(abs(x), 9999.0)
+            fill[j] += 1
+    out = np.empty(P)
+    for j in range(P):
+        n = counts[j]
+        if n == 0:
+            out[j] = k * min_sigma
+            continue
+        seg = np.sort(vals[starts[j]:starts[j + 1]])
+        off = j * 1e4
+        med = (off + seg[n // 2]) - off
+        out[j] = k * max(mad_to_sigma * med, min_sigma)
+    return out
+
+
 class PoseMath:
     """Vectorised increment integration and forward kinematics for one body.
 
@@ -613,27 +655,11 @@ class Tracker:
             sigma = MAD_TO_SIGMA * float(np.median(r)) if r.size else MIN_SIGMA
             return self.robust_k * max(sigma, MIN_SIGMA)
         P = len(self.body.parts)
-        vals, parts = [], []
-        for vi, lev, n in n_views_pts:
-            vals.append(np.abs(self.resid[vi][lev][:n:SCALE_SUBSAMPLE]))
-            parts.append(self._level_parts[vi][lev][::SCALE_SUBSAMPLE])
-        out = np.full(P, self.robust_k * MIN_SIGMA)
-        if not vals:
-            return out
-        a = np.concatenate(vals)
-        p = np.concatenate(parts)
-        ok = np.isfinite(a)
-        a, p = a[ok], p[ok]
-        if not a.size:
-            return out
-        # one sort gives every part's median: key = part * 1e4 + |r| (|r| < 1e4 grey levels)
-        key = np.sort(p * 1e4 + np.minimum(a, 9999.0))
-        counts = np.bincount(p, minlength=P)
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        has = counts > 0
-        med = key[(starts + counts // 2)[has]] - np.flatnonzero(has) * 1e4
-        out[has] = self.robust_k * np.maximum(MAD_TO_SIGMA * med, MIN_SIGMA)
-        return out
+        if not n_views_pts:
+            return np.full(P, self.robust_k * MIN_SIGMA)
+        a = np.concatenate([self.resid[vi][lev][:n:SCALE_SUBSAMPLE] for vi, lev, n in n_views_pts])
+        p = np.concatenate([self._level_parts[vi][lev][::SCALE_SUBSAMPLE] for vi, lev, n in n_views_pts])
+        return part_robust_scales(a, p, P, self.robust_k, MAD_TO_SIGMA, MIN_SIGMA)
 
     def _pass(self, pts_level, lev: int, T: np.ndarray, robust_c: float, do_matrix: bool, vis=None) -> None:
         for vi, pts in enumerate(pts_level):

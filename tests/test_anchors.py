@@ -466,3 +466,24 @@ def test_flow_gate_kernel_equals_the_numpy_rounding(rng):
         n = ST._gate_kernel(uv, weight, keep, float(s))
         assert n == int(off.sum()) > 0
         np.testing.assert_array_equal(weight, want)
+
+
+def test_abs_median_kernel_equals_the_numpy_median_bit_for_bit(rng):
+    """anchors.abs_median (the template term's robust scale) against np.median of the finite |r|."""
+    from mvtrack.anchors import abs_median
+
+    for trial in range(300):
+        n = int(rng.integers(1, 2500))
+        r = rng.normal(size=n) * 10.0 ** rng.uniform(-3, 3)
+        if trial % 3 == 0:
+            r = np.round(r, 1)   # ties
+        if trial % 4 == 0:
+            r[rng.integers(0, n, size=n // 8 + 1)] = np.nan
+        if trial % 5 == 0:
+            r[rng.integers(0, n, size=n // 8 + 1)] = -np.inf
+        a = np.abs(r)
+        a = a[np.isfinite(a)]
+        want = float(np.median(a)) if a.size else np.nan
+        got = float(abs_median(r.copy()))
+        assert got == want or (np.isnan(want) and np.isnan(got)), (n, got, want)
+    assert np.isnan(abs_median(np.array([np.nan, np.inf])))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from mvtrack.solver import SolverOptions, solve_increment
 
@@ -88,3 +89,20 @@ def test_more_damping_shortens_the_step(rng):
     a = solve_increment(H, g, np.zeros(n, bool), SolverOptions(lm_lambda=0.0)).delta
     b = solve_increment(H, g, np.zeros(n, bool), SolverOptions(lm_lambda=1.0)).delta
     assert np.linalg.norm(b) < np.linalg.norm(a)
+
+
+def test_the_lapack_solve_equals_scipys_cho_solve_bit_for_bit(rng):
+    """solver._cholesky_solve calls potrf/potrs directly: the values of scipy's cho_solve(cho_factor)."""
+    from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+    from mvtrack.solver import _cholesky_solve
+
+    for n in (1, 6, 39):
+        A = spd(n, rng, cond=1e6) * 10.0 ** rng.uniform(-3, 6)
+        g = rng.normal(size=n)
+        A0, g0 = A.copy(), g.copy()
+        got = _cholesky_solve(A, g)
+        assert np.array_equal(got, cho_solve(cho_factor(A, check_finite=False), g, check_finite=False))
+        assert np.array_equal(A, A0) and np.array_equal(g, g0)   # the inputs are left as they were
+    with pytest.raises(LinAlgError, match="2-th leading minor not positive definite"):
+        _cholesky_solve(np.diag([1.0, -1.0, 2.0]), np.ones(3))

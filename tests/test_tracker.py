@@ -428,3 +428,39 @@ def test_better_solve_ranks_ok_then_no_jump_then_residual(body):
     assert better_solve(res("ok", 5.0), near, res("ok", 9.0), near, ref, fps)
     assert not better_solve(res("ok", 9.0), near, res("ok", 5.0), near, ref, fps)
     assert not better_solve(res("ok", 5.0), near, res("ok", 5.0), near, ref, fps)   # a tie keeps b
+
+
+def _part_scales_numpy(r, part, P, k, mad, min_sigma):
+    """The numpy formulation of the per-part robust scales (one sort of part-offset keys)."""
+    out = np.full(P, k * min_sigma)
+    a, p = np.abs(r), part
+    ok = np.isfinite(a)
+    a, p = a[ok], p[ok]
+    if not a.size:
+        return out
+    key = np.sort(p * 1e4 + np.minimum(a, 9999.0))
+    counts = np.bincount(p, minlength=P)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    has = counts > 0
+    med = key[(starts + counts // 2)[has]] - np.flatnonzero(has) * 1e4
+    out[has] = k * np.maximum(mad * med, min_sigma)
+    return out
+
+
+def test_part_robust_scales_kernel_equals_the_numpy_formulation_bit_for_bit(rng):
+    from mvtrack.tracker import MAD_TO_SIGMA, MIN_SIGMA, part_robust_scales
+
+    P = 12
+    for trial in range(200):
+        n = int(rng.integers(0, 5000))
+        r = rng.normal(size=n) * 10.0 ** rng.uniform(-1, 3.5)   # some beyond the keys' 9999 cap
+        if trial % 3 == 0:
+            r = np.round(r, 2)
+        if trial % 4 == 0 and n:
+            r[rng.integers(0, n, size=n // 6 + 1)] = np.nan
+        part = rng.integers(0, P - 2, size=n).astype(np.int32)   # two parts without residuals
+        got = part_robust_scales(r, part, P, 4.685, MAD_TO_SIGMA, MIN_SIGMA)
+        want = _part_scales_numpy(r, part, P, 4.685, MAD_TO_SIGMA, MIN_SIGMA)
+        assert np.array_equal(got, want), trial
+    assert np.array_equal(part_robust_scales(np.full(3, np.nan), np.zeros(3, np.int32), P, 2.0, 1.5, 3.0),
+                          np.full(P, 6.0))
