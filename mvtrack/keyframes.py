@@ -114,6 +114,12 @@ REFIT_MAX_SHIFT_LOST = 0.5
 #: ... or turns a trunk part (root, parts with several children) by more than this (rad): silhouettes
 #: do not tell front from back, a turned-around trunk fits them as well.
 REFIT_MAX_TRUNK_TURN = 0.6
+#: ... except, below LOW_RATE_FPS, for a re-fit that restores a degraded frame's overlap (see
+#: IOU_RESTORE_DROP): up to this (rad). A trunk the silhouettes would have turned round is half a turn
+#: off; a restoring re-fit that turns it by less undoes the tracker's drift (the 30 fps pitch without a
+#: clip: the waist tracked 24 degrees off, its re-fit 12 degrees off and 36 degrees from the tracked
+#: one, the mean joint error 70 -> 11 mm, refused by the 0.6 rad bound; docs/robustness.md, Session 16).
+REFIT_MAX_TRUNK_TURN_RESTORE = 1.57
 #: Use fit-init's limb search after a re-fit that did not bring the overlap back.
 REFIT_SEARCH = True
 #: A re-fit of a frame that is ok moves no part origin or marker farther than this (m), plus this
@@ -153,6 +159,16 @@ REFIT_ROWS = 240
 #: Frames between two re-fits of frames that are ok (the cost is bounded; a lost frame is re-fitted
 #: at once).
 REFIT_MIN_GAP = 4
+#: Below this frame rate a whipping limb outruns the flow within a frame (at 30 frames/s a forearm
+#: moves 0.3 m a frame, blurred), and the re-fits chase it: a degraded frame right after an accepted
+#: re-fit is re-fitted at once (the flow that followed the re-fit lost the limb it put back), a re-fit
+#: that wins back half of a degraded frame's shortfall is a correction in views with holes too, and one
+#: that restores the overlap may turn a trunk part by up to REFIT_MAX_TRUNK_TURN_RESTORE. Measured on
+#: the simulated 30 fps pitches (docs/robustness.md, Session 16): `mvtrack simulate --motion pitch`
+#: seeds 0-3 without a clip 16.1 -> 8.1 mm, with one 11.1 -> 5.6; the harness's 24 runs at 30 frames/s
+#: 17.9 -> 17.1. At 60 frames/s and more each rule measured worse or even on the 56 harness runs (the
+#: first 14.64 -> 15.66 mm in Session 15; the other two 13.76 -> 13.89, 3 runs better, 4 worse).
+LOW_RATE_FPS = 50.0
 #: After this many failed re-fits in a row, re-fits are tried only every REFIT_BACKOFF frames.
 REFIT_MAX_FAILS = 3
 REFIT_BACKOFF = 15
@@ -614,6 +630,10 @@ class KeyFrames:
         not_ok = res.status != STATUS_OK or lost
         due = REFIT_EVERY > 0 and self.since_refit >= REFIT_EVERY
         spaced = not_ok or self.since_refit >= REFIT_MIN_GAP   # ok frames: not every frame
+        # ... but below LOW_RATE_FPS a degraded frame right after an accepted re-fit at once
+        low_rate = self.fps < LOW_RATE_FPS
+        chase = low_rate and degraded and self.since_refit == 1 and self._last_outcome() == "accepted"
+        spaced = spaced or chase
         outcome = None
         accept = max(IOU_ACCEPT_FLOOR, ref - IOU_ACCEPT_DROP)
         # a frame that is not ok right after one that was (a solve that jumped or diverged, not a loss):
@@ -651,19 +671,22 @@ class KeyFrames:
             res.timings["refit"] = 1e3 * (time.perf_counter() - t0)
             # a re-fit corrects the estimate: its change is bounded in position only (silhouettes do
             # not see a limb's twist, which the fit sets towards its rest angle)
-            jump = float(np.linalg.norm(new_pose.t_root - pose.t_root)) > (REFIT_MAX_SHIFT_LOST if not_ok
-                                                                           else REFIT_MAX_SHIFT) \
-                or (not not_ok and self._trunk_turn(pose, new_pose) > REFIT_MAX_TRUNK_TURN) or turned(new_pose)
             # a frame that is ok is corrected locally: a re-fit that moves a joint or a hand or foot
             # farther is another solution the silhouettes allow as well, not a correction
             # -- unless it restores a degraded frame's overlap to what good fits reach now: then the
             # tracked pose was the wrong solution (a limb the flow carried astray), not the re-fit
             # (from silhouettes in at least RESTORE_MIN_VIEWS views: two do not pin a limb in depth)
-            # (or, where every view's silhouette is its own, wins back half of the shortfall: motion blur)
+            # (or wins back half of the shortfall: motion blur keeps even the true pose's overlap low --
+            # where no view has holes, or below LOW_RATE_FPS: each pose's overlap takes its own
+            # silhouette in the holes, so the gain is measured where the silhouettes tell something)
             near_ref = mean2 >= ref - IOU_RESTORE_DROP
-            most_back = not self._has_holes() and mean2 - mean >= IOU_RESTORE_FRACTION * (ref - mean)
+            most_back = (low_rate or not self._has_holes()) and mean2 - mean >= IOU_RESTORE_FRACTION * (ref - mean)
             restores = degraded and mean2 - mean >= IOU_RESTORE_GAIN and (near_ref or most_back) \
                 and np.count_nonzero(np.isfinite(iou2)) >= RESTORE_MIN_VIEWS
+            max_turn = REFIT_MAX_TRUNK_TURN_RESTORE if (restores and low_rate) else REFIT_MAX_TRUNK_TURN
+            jump = float(np.linalg.norm(new_pose.t_root - pose.t_root)) > (REFIT_MAX_SHIFT_LOST if not_ok
+                                                                           else REFIT_MAX_SHIFT) \
+                or (not not_ok and self._trunk_turn(pose, new_pose) > max_turn) or turned(new_pose)
             local = not_ok or restores or self._largest_move(pose, new_pose) <= \
                 REFIT_MAX_MOVE + REFIT_MOVE_PER_IOU * max(0.0, mean2 - mean)
             good = mean2 >= accept and not jump and local

@@ -146,7 +146,7 @@ def test_a_view_whose_silhouettes_stop_matching_is_no_longer_used(caplog):
     assert pol.bad_views == set()
 
 
-def _decision_policy(monkeypatch, iou_before: float, iou_refit: float, history: float = 0.92):
+def _decision_policy(monkeypatch, iou_before: float, iou_refit: float, history: float = 0.92, fps: float = 60.0):
     """A policy of 4 views whose recent ok frames reached ``history``; the frame to check measures
     ``iou_before`` and its re-fit ``iou_refit`` (the fit itself replaced by a pose marker)."""
     from mvtrack.kinematics import Pose
@@ -157,7 +157,7 @@ def _decision_policy(monkeypatch, iou_before: float, iou_refit: float, history: 
                               request_templates=lambda: requests.append(1))
     tracker = SimpleNamespace(renderer=None, skip=set(), anchors=anchors,
                               cameras=[SimpleNamespace(name=f"cam{k + 1}") for k in range(4)])
-    pol = kf.KeyFrames(tracker, 60.0)
+    pol = kf.KeyFrames(tracker, fps)
     pol.bad_views = set()
     pol.restore(_records(np.full(kf.IOU_HISTORY, history)))
     tracked = Pose(np.tile(np.eye(3), (12, 1, 1)), np.zeros(3))
@@ -276,3 +276,61 @@ def test_a_refit_that_does_not_recover_may_not_turn_the_trunk(monkeypatch, turn,
     monkeypatch.setattr(pol, "_trunk_turn", lambda a, b: turn)
     pose, res = pol.check(100, tracked, tracked, _frame_result(STATUS_LOST), lost=True)
     assert pose is refitted and res.terms["refit"] == "accepted" and "recovered" in res.flags
+
+
+@pytest.mark.parametrize("fps, chased", [(30.0, True), (kf.LOW_RATE_FPS, False), (60.0, False)])
+def test_below_50_fps_a_degraded_frame_right_after_an_accepted_refit_is_refitted_at_once(monkeypatch, fps, chased):
+    """Ok frames are re-fitted at most every REFIT_MIN_GAP frames, but below LOW_RATE_FPS a
+    degraded frame right after an accepted re-fit is re-fitted at once (a 30 fps whip outruns the flow
+    within a frame); not after a re-fit that failed, nor a frame later."""
+    before = 0.92 - kf.IOU_DROP - 0.01          # degraded, above the recovery bound
+    for last, gap, expect in (("accepted", 0, chased), ("failed", 0, False), ("accepted", 1, False)):
+        pol, tracked, refitted = _decision_policy(monkeypatch, before, before + 0.03, fps=fps)
+        pol._remember(STATUS_OK, frozenset({"refit"} if last == "accepted" else ()),
+                      {"iou": 0.92, "iou_min": 0.92, "refit": last})
+        for _ in range(gap):
+            pol._remember(STATUS_OK, frozenset(), {"iou": 0.92, "iou_min": 0.92})
+        assert pol.since_refit == 1 + gap
+        pose, res = pol.check(100, tracked, tracked, _frame_result(), lost=False)
+        assert ("refit" in res.terms) == expect, (last, gap)
+        assert pose is (refitted if expect else tracked)
+
+
+@pytest.mark.parametrize("before, after, turn, outcome", [
+    (0.85, 0.915, 1.0, "accepted"),                                   # restores: a drifted trunk turned back
+    (0.85, 0.915, kf.REFIT_MAX_TRUNK_TURN_RESTORE + 0.2, "failed"),   # ... not turned round
+    (0.87, 0.89, 1.0, "failed"),                                      # no restoring gain: 0.6 rad holds
+    (0.87, 0.89, kf.REFIT_MAX_TRUNK_TURN - 0.1, "accepted")])
+def test_a_refit_that_restores_the_overlap_may_turn_a_drifted_trunk_back(monkeypatch, before, after, turn, outcome):
+    """An ok frame's re-fit may turn no trunk part by more than REFIT_MAX_TRUNK_TURN (silhouettes do not
+    tell front from back), but below LOW_RATE_FPS one that restores a degraded frame's overlap to near
+    the reference may turn it by up to REFIT_MAX_TRUNK_TURN_RESTORE: a turned-round trunk is half a turn
+    off. At 60 frames/s the 0.6 rad bound holds for every re-fit of an ok frame."""
+    for fps in (30.0, 60.0):
+        pol, tracked, refitted = _decision_policy(monkeypatch, before, after, fps=fps)
+        monkeypatch.setattr(pol, "_trunk_turn", lambda a, b: turn if b is refitted else 0.0)
+        pose, res = pol.check(100, tracked, tracked, _frame_result(), lost=False)
+        want = outcome if fps < kf.LOW_RATE_FPS or turn <= kf.REFIT_MAX_TRUNK_TURN else "failed"
+        assert res.terms["refit"] == want, fps
+        assert pose is (refitted if want == "accepted" else tracked)
+
+
+@pytest.mark.parametrize("holes, fps, accepted", [(False, 60.0, True), (True, 60.0, False), (True, 30.0, True)])
+def test_a_refit_that_wins_back_most_of_the_shortfall_is_a_correction(monkeypatch, holes, fps, accepted):
+    """A degraded frame's re-fit that wins back half of its overlap's shortfall from the reference
+    (IOU_RESTORE_FRACTION) may move a limb farther than the locality bound: where no view has
+    first-frame holes, and below LOW_RATE_FPS in views with holes too (their overlaps take each pose's
+    own silhouette in the holes)."""
+    pol, tracked, refitted = _decision_policy(monkeypatch, 0.80, 0.87, fps=fps)   # reference 0.92: 0.07 of 0.12
+    if holes:
+        pol.holes = [np.eye(4, dtype=bool)] * 4
+        assert pol._has_holes()
+    monkeypatch.setattr(pol, "_largest_move", lambda a, b: 0.5)
+    pose, res = pol.check(100, tracked, tracked, _frame_result(), lost=False)
+    assert res.terms["refit"] == ("accepted" if accepted else "failed")
+    assert pose is (refitted if accepted else tracked)
+    # half of the shortfall not won back: a move that large is another solution, not a correction
+    pol, tracked, refitted = _decision_policy(monkeypatch, 0.80, 0.85, fps=fps)
+    monkeypatch.setattr(pol, "_largest_move", lambda a, b: 0.5)
+    pose, res = pol.check(100, tracked, tracked, _frame_result(), lost=False)
+    assert res.terms["refit"] == "failed" and pose is tracked
