@@ -669,8 +669,6 @@ class KeyFrames:
                     new_pose, iou2, mean2 = alt, iou3, mean3
             self.seconds += time.perf_counter() - t0
             res.timings["refit"] = 1e3 * (time.perf_counter() - t0)
-            # a re-fit corrects the estimate: its change is bounded in position only (silhouettes do
-            # not see a limb's twist, which the fit sets towards its rest angle)
             # a frame that is ok is corrected locally: a re-fit that moves a joint or a hand or foot
             # farther is another solution the silhouettes allow as well, not a correction
             # -- unless it restores a degraded frame's overlap to what good fits reach now: then the
@@ -683,6 +681,8 @@ class KeyFrames:
             most_back = (low_rate or not self._has_holes()) and mean2 - mean >= IOU_RESTORE_FRACTION * (ref - mean)
             restores = degraded and mean2 - mean >= IOU_RESTORE_GAIN and (near_ref or most_back) \
                 and np.count_nonzero(np.isfinite(iou2)) >= RESTORE_MIN_VIEWS
+            # a re-fit corrects the estimate: its change is bounded in position only (silhouettes do
+            # not see a limb's twist, which the fit sets towards its rest angle) and in the trunk's turn
             max_turn = REFIT_MAX_TRUNK_TURN_RESTORE if (restores and low_rate) else REFIT_MAX_TRUNK_TURN
             jump = float(np.linalg.norm(new_pose.t_root - pose.t_root)) > (REFIT_MAX_SHIFT_LOST if not_ok
                                                                            else REFIT_MAX_SHIFT) \
