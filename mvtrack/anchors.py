@@ -109,24 +109,6 @@ TEMPLATE_ROBUST_K = 1.345
 EDGE_HUBER_PX = 1.0
 
 
-@njit(cache=True, nogil=True)
-def abs_median(r: np.ndarray) -> float:
-    """Median of ``|r|`` over the finite entries of ``r`` (N,), NaN when there are none.
-
-    The value of ``np.median(np.abs(r)[np.isfinite(r)])`` bit for bit (tested), without its
-    temporaries; ``r`` is overwritten (a scratch copy).
-    """
-    m = 0
-    for i in range(r.size):
-        x = r[i]
-        if np.isfinite(x):
-            r[m] = abs(x)
-            m += 1
-    if m == 0:
-        return np.nan
-    return np.median(r[:m])
-
-
 # ---------------------------------------------------------------------------
 # model points: the visible template points
 
@@ -583,7 +565,7 @@ class Anchors:
         r = [self._resid[("t", vi)][:per[lev].n] for vi, per in enumerate(self.tmpl_pts)
              if vi not in self.skip and per[lev].n]
         if r:
-            med = float(abs_median(np.concatenate(r)))   # (a new array: the kernel's scratch)
+            med = float(eq.abs_median(np.concatenate(r)))   # (a new array: the kernel's scratch)
             if np.isfinite(med):
                 c = TEMPLATE_ROBUST_K * max(MAD_TO_SIGMA * med, TEMPLATE_MIN_SIGMA)
                 for k in range(lev + 1):

@@ -692,6 +692,24 @@ def make_stack(image: np.ndarray, gx: np.ndarray, gy: np.ndarray, out: np.ndarra
     return out
 
 
+@njit(cache=True, nogil=True)
+def abs_median(r: np.ndarray) -> float:
+    """Median of ``|r|`` over the finite entries of ``r`` (N,), NaN when there are none.
+
+    The value of ``np.median(np.abs(r)[np.isfinite(r)])`` bit for bit (tested), without its
+    temporaries; ``r`` is overwritten (a scratch copy).
+    """
+    m = 0
+    for i in range(r.size):
+        x = r[i]
+        if np.isfinite(x):
+            r[m] = abs(x)
+            m += 1
+    if m == 0:
+        return np.nan
+    return np.median(r[:m])
+
+
 # ---------------------------------------------------------------------------
 # the numpy reference (same computation, rows by broadcasting, A.T @ A by BLAS)
 

@@ -650,9 +650,8 @@ class Tracker:
             return 1.0
         if not self.options.per_part_scale:
             parts = [self.resid[vi][lev][:n:SCALE_SUBSAMPLE] for vi, lev, n in n_views_pts]
-            r = np.concatenate(parts) if parts else np.zeros(0)
-            r = np.abs(r[np.isfinite(r)])
-            sigma = MAD_TO_SIGMA * float(np.median(r)) if r.size else MIN_SIGMA
+            med = float(eq.abs_median(np.concatenate(parts))) if parts else float("nan")
+            sigma = MAD_TO_SIGMA * med if np.isfinite(med) else MIN_SIGMA
             return self.robust_k * max(sigma, MIN_SIGMA)
         P = len(self.body.parts)
         if not n_views_pts:

@@ -469,8 +469,8 @@ def test_flow_gate_kernel_equals_the_numpy_rounding(rng):
 
 
 def test_abs_median_kernel_equals_the_numpy_median_bit_for_bit(rng):
-    """anchors.abs_median (the template term's robust scale) against np.median of the finite |r|."""
-    from mvtrack.anchors import abs_median
+    """equations.abs_median (the template term's robust scale) against np.median of the finite |r|."""
+    abs_median = eq.abs_median
 
     for trial in range(300):
         n = int(rng.integers(1, 2500))
