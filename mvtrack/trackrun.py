@@ -23,6 +23,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 
+import cv2
 import numpy as np
 from threadpoolctl import threadpool_limits
 
@@ -47,6 +48,12 @@ PREFETCH_FRAMES = 3
 #: same poses (14.56 mm both; a chaotic sequence: another rounding, another outcome), and the bench
 #: walk's process took the same time (9.3-10.3 s against 9.3-9.4 s).
 TRACK_BLAS_THREADS = 1
+#: OpenCV's own worker threads while tracking (``cv2.setNumThreads``; 1: each call runs in the thread
+#: that makes it). The tracker's three threads (solve, reader, decoder) already share the cores, and
+#: OpenCV's pool (one worker per core) waits actively between calls: on the bench walk's FFV1 video
+#: (2 cores, four interleaved pairs of process runs) the system CPU time went from 1.2-1.8 s to
+#: 0.6-0.9 s, the wall time stayed within the machine's noise, the poses stayed the same.
+TRACK_CV_THREADS = 1
 
 
 class _Prefetch:
@@ -231,6 +238,8 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
                          tracker.anchors.filler.filled)
     counter = itertools.count(offset)
     blas = threadpool_limits(limits=TRACK_BLAS_THREADS, user_api="blas")
+    cv_threads = cv2.getNumThreads()
+    cv2.setNumThreads(TRACK_CV_THREADS)
     reader = _Prefetch(video, lambda views: tracker.prepare_frame(views, next(counter)))
     try:
         n = _track_loop(tracker, body, reader, pose, options, sink, first_frame, fps, progress, summary,
@@ -241,6 +250,7 @@ def track(rig, body: Body, video, init_T: np.ndarray, options: TrackOptions = Tr
             log.info("track: %d background pixels learned behind the subject", tracker.anchors.filler.filled)
         reader.close()
         blas.restore_original_limits()
+        cv2.setNumThreads(cv_threads)
     if n == 0:
         raise TrackingError("the video has no frames to track")
     if resume is not None:  # the reference frame was not written again

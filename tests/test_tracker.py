@@ -175,12 +175,15 @@ def test_unrelated_frame_is_not_ok(mesh_sequence):
     assert sink.frames[12].status != "ok"
 
 
-def test_blas_runs_on_one_thread_while_tracking_and_is_restored_after(mesh_sequence):
+def test_blas_and_opencv_run_on_one_thread_while_tracking_and_are_restored_after(mesh_sequence):
     """BLAS threads split their sums by the threads free at the call, which the reader threads
-    change (trackrun.TRACK_BLAS_THREADS): the loop runs with one, the caller's setting comes back."""
+    change (trackrun.TRACK_BLAS_THREADS); OpenCV's pool waits actively beside the tracker's own
+    threads (trackrun.TRACK_CV_THREADS): the loop runs with one of each, the caller's settings
+    come back."""
+    import cv2
     from threadpoolctl import threadpool_info, threadpool_limits
 
-    from mvtrack.trackrun import TRACK_BLAS_THREADS
+    from mvtrack.trackrun import TRACK_BLAS_THREADS, TRACK_CV_THREADS
 
     body, cams, rend, Ts, video = mesh_sequence
     rig = Rig(30.0, Layout("separate"), tuple(cams))
@@ -192,14 +195,21 @@ def test_blas_runs_on_one_thread_while_tracking_and_is_restored_after(mesh_seque
 
     class Sink(ListSink):
         def write(self, f):
-            seen.append(blas_threads())
+            seen.append((blas_threads(), cv2.getNumThreads()))
             super().write(f)
 
-    with threadpool_limits(limits=2, user_api="blas"):
-        before = blas_threads()
-        track(rig, body, video[:4], Ts[0], TrackOptions(), Sink(), renderer=rend)
-        assert blas_threads() == before
-    assert before and len(seen) == 4 and all(s == [TRACK_BLAS_THREADS] for s in seen), (before, seen)
+    cv_before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(3)
+        with threadpool_limits(limits=2, user_api="blas"):
+            before = blas_threads()
+            track(rig, body, video[:4], Ts[0], TrackOptions(), Sink(), renderer=rend)
+            assert blas_threads() == before
+        assert cv2.getNumThreads() == 3
+    finally:
+        cv2.setNumThreads(cv_before)
+    assert before and len(seen) == 4 and all(s == ([TRACK_BLAS_THREADS], TRACK_CV_THREADS) for s in seen), \
+        (before, seen)
 
 
 def test_body_out_of_view_is_lost(mesh_sequence):
