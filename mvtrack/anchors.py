@@ -63,6 +63,7 @@ from numba import njit
 
 from . import equations as eq
 from .foreground import ForegroundModel, clean_roi
+from .robuststats import MAD_TO_SIGMA
 from .silterms import (OUTLINE_INSET_PX, SIL_BAND_PX, SilhouetteFrame, _gate_kernel, accumulate_coverage,
                        accumulate_outline, coverage_points, edge_stacks, outline_points, silhouette_frame)
 
@@ -100,8 +101,7 @@ TEMPLATE_DEPTH_TOL = 0.03
 TEMPLATE_STRIDE = 2
 #: Static weight of template points on region boundaries (their grey level mixes surfaces).
 TEMPLATE_BOUNDARY_WEIGHT = 0.3
-#: MAD -> sigma; smallest robust scale of the template residual (grey levels).
-MAD_TO_SIGMA = 1.4826
+#: Smallest robust scale of the template residual (grey levels).
 TEMPLATE_MIN_SIGMA = 3.0
 #: Huber constant of the template residual in units of its robust scale.
 TEMPLATE_ROBUST_K = 1.345

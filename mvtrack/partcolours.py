@@ -17,6 +17,8 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from .robuststats import MAD_TO_SIGMA
+
 # ---- tuning constants ---------------------------------------------------------
 #: Parts with fewer interior pixels (all views) than this get no colour model.
 COLOUR_MIN_PIXELS = 30
@@ -26,8 +28,6 @@ COLOUR_MIN_SPREAD = 6.0
 COLOUR_MERGE_SIGMAS = 3.0
 #: A pixel further than this many spreads from every part colour has no class.
 COLOUR_OUTLIER_SIGMAS = 4.0
-#: Consistency factor of the median absolute deviation for a Gaussian.
-MAD_TO_SIGMA = 1.4826
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ import numpy as np
 from numba import njit
 
 from .errors import InputError
+from .robuststats import MAD_TO_SIGMA
 
 #: Frames sampled across a video for the temporal-median background.
 MEDIAN_SAMPLES = 25
@@ -30,8 +31,6 @@ MIN_NOISE = 1.0
 #: For Gaussian noise of std s per channel, the median chromaticity distortion
 #: (2 degrees of freedom, Rayleigh) is s * sqrt(2 ln 2).
 RAYLEIGH_MEDIAN = float(np.sqrt(2.0 * np.log(2.0)))
-#: Consistency factor of the median absolute deviation for a Gaussian.
-MAD_TO_SIGMA = 1.4826
 
 
 @dataclass(frozen=True)

@@ -44,12 +44,11 @@ from .camera import Camera
 from .errors import InputError
 from .imageops import MIN_LEVEL_SIDE, Undistorter, gradient_stack, half, level_camera, max_levels, to_grey
 from .kinematics import Pose, increment_between, pose_from_world
+from .robuststats import MAD_TO_SIGMA
 from .solver import SolverOptions, check_system, solve_increment
 
 log = logging.getLogger(__name__)
 
-#: MAD -> standard deviation of a normal distribution.
-MAD_TO_SIGMA = 1.4826
 #: Smallest robust residual scale (grey levels): image noise and quantisation floor.
 MIN_SIGMA = 2.0
 #: Use every k-th residual for the robust scale (a median over ~1/k of the points is plenty).

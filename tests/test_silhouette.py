@@ -256,3 +256,17 @@ def test_a_small_blob_next_to_the_subject_is_kept_a_far_one_is_not():
     assert not m[20:26, 20:28].any(), "the far blob"
     assert not m[120:122, 163:166].any(), "the speck (under the relative minimum)"
     np.testing.assert_array_equal(clean_roi(raw, opts)[0], m)
+
+
+def test_mad_to_sigma_is_the_normal_consistency_factor(rng):
+    """One factor for every robust scale (mvtrack.robuststats): 1 / Phi^-1(3/4), and the MAD of normal
+    samples times it estimates their standard deviation."""
+    from scipy.stats import norm
+
+    from mvtrack import anchors, partcolours, silhouette, tracker
+    from mvtrack.robuststats import MAD_TO_SIGMA
+
+    assert MAD_TO_SIGMA == pytest.approx(1.0 / norm.ppf(0.75), abs=5e-5)
+    x = rng.normal(3.0, 2.5, 200_000)
+    assert MAD_TO_SIGMA * np.median(np.abs(x - np.median(x))) == pytest.approx(2.5, rel=0.01)
+    assert anchors.MAD_TO_SIGMA is partcolours.MAD_TO_SIGMA is silhouette.MAD_TO_SIGMA is tracker.MAD_TO_SIGMA
