@@ -331,6 +331,45 @@ def coverage_points(labels: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: 
     return CoverageSet(np.ascontiguousarray(p_part), np.ascontiguousarray(q), np.ascontiguousarray(n), starts)
 
 
+@njit(cache=True, fastmath=True, nogil=True, inline="always")
+def _part_in_camera(R_cw, t_cw, Rw, Rc, tc):
+    """``T_cam_part`` of one part into ``Rc`` (3, 3) and ``tc`` (3,): ``R_cw`` (3, 3), ``t_cw`` (3,) the
+    camera's ``T_cam_world``, ``Rw`` (4, 4) the part's ``T_world_part``."""
+    for a in range(3):
+        for b in range(3):
+            Rc[a, b] = R_cw[a, 0] * Rw[0, b] + R_cw[a, 1] * Rw[1, b] + R_cw[a, 2] * Rw[2, b]
+    for a in range(3):
+        tc[a] = R_cw[a, 0] * Rw[0, 3] + R_cw[a, 1] * Rw[1, 3] + R_cw[a, 2] * Rw[2, 3] + t_cw[a]
+
+
+@njit(cache=True, fastmath=True, nogil=True, inline="always")
+def _add_image_row(gx, gy, u, v, iz, fx, fy, cx, cy, R_cw, Rw, px, py, pz, om, r, w6, M, vec, j):
+    """One row of a residual ``r`` that moves with the image gradient ``(gx, gy)`` at the projection
+    ``(u, v)`` (``iz`` = 1 / depth) of the part point ``p``: its 6 columns of part ``j`` (world
+    translation, then rotation about the part's origin) into ``w6``, weighted by ``om`` into the
+    blocks ``M`` (P, 6, 6) (upper triangle) and ``vec`` (P, 6)."""
+    ecx = gx * fx * iz
+    ecy = gy * fy * iz
+    ecz = -(gx * (u - cx) + gy * (v - cy)) * iz
+    e0 = R_cw[0, 0] * ecx + R_cw[1, 0] * ecy + R_cw[2, 0] * ecz
+    e1 = R_cw[0, 1] * ecx + R_cw[1, 1] * ecy + R_cw[2, 1] * ecz
+    e2 = R_cw[0, 2] * ecx + R_cw[1, 2] * ecy + R_cw[2, 2] * ecz
+    dx = Rw[0, 0] * px + Rw[0, 1] * py + Rw[0, 2] * pz
+    dy = Rw[1, 0] * px + Rw[1, 1] * py + Rw[1, 2] * pz
+    dz = Rw[2, 0] * px + Rw[2, 1] * py + Rw[2, 2] * pz
+    w6[0] = e0
+    w6[1] = e1
+    w6[2] = e2
+    w6[3] = dy * e2 - dz * e1
+    w6[4] = dz * e0 - dx * e2
+    w6[5] = dx * e1 - dy * e0
+    for a in range(6):
+        oa = om * w6[a]
+        vec[j, a] -= oa * r
+        for b in range(a, 6):
+            M[j, a, b] += oa * w6[b]
+
+
 @njit(cache=True, fastmath=True, nogil=True)
 def _coverage_kernel(p_part, q, nrm, part_start, T_world_part, R_cw, t_cw, fx, fy, cx, cy, c, cutoff, weight,
                      do_matrix, M, vec, stats):
@@ -342,19 +381,15 @@ def _coverage_kernel(p_part, q, nrm, part_start, T_world_part, R_cw, t_cw, fx, f
     wssr = 0.0
     wsum = 0.0
     w6 = np.empty(6)
+    Rc = np.empty((3, 3))
+    tc = np.empty(3)
     for j in range(P):
         s0 = part_start[j]
         s1 = part_start[j + 1]
         if s1 <= s0:
             continue
         Rw = T_world_part[j]
-        Rc = np.empty((3, 3))
-        for a in range(3):
-            for b in range(3):
-                Rc[a, b] = R_cw[a, 0] * Rw[0, b] + R_cw[a, 1] * Rw[1, b] + R_cw[a, 2] * Rw[2, b]
-        tc = np.empty(3)
-        for a in range(3):
-            tc[a] = R_cw[a, 0] * Rw[0, 3] + R_cw[a, 1] * Rw[1, 3] + R_cw[a, 2] * Rw[2, 3] + t_cw[a]
+        _part_in_camera(R_cw, t_cw, Rw, Rc, tc)
         for k in range(s0, s1):
             px = p_part[k, 0]
             py = p_part[k, 1]
@@ -380,26 +415,7 @@ def _coverage_kernel(p_part, q, nrm, part_start, T_world_part, R_cw, t_cw, fx, f
                 continue
             gx = -nrm[k, 0]
             gy = -nrm[k, 1]
-            ecx = gx * fx * iz
-            ecy = gy * fy * iz
-            ecz = -(gx * (u - cx) + gy * (v - cy)) * iz
-            e0 = R_cw[0, 0] * ecx + R_cw[1, 0] * ecy + R_cw[2, 0] * ecz
-            e1 = R_cw[0, 1] * ecx + R_cw[1, 1] * ecy + R_cw[2, 1] * ecz
-            e2 = R_cw[0, 2] * ecx + R_cw[1, 2] * ecy + R_cw[2, 2] * ecz
-            dx = Rw[0, 0] * px + Rw[0, 1] * py + Rw[0, 2] * pz
-            dy = Rw[1, 0] * px + Rw[1, 1] * py + Rw[1, 2] * pz
-            dz = Rw[2, 0] * px + Rw[2, 1] * py + Rw[2, 2] * pz
-            w6[0] = e0
-            w6[1] = e1
-            w6[2] = e2
-            w6[3] = dy * e2 - dz * e1
-            w6[4] = dz * e0 - dx * e2
-            w6[5] = dx * e1 - dy * e0
-            for a in range(6):
-                oa = om * w6[a]
-                vec[j, a] -= oa * r
-                for b in range(a, 6):
-                    M[j, a, b] += oa * w6[b]
+            _add_image_row(gx, gy, u, v, iz, fx, fy, cx, cy, R_cw, Rw, px, py, pz, om, r, w6, M, vec, j)
     stats[0] += part_start[P] - part_start[0]
     stats[1] += n_valid
     stats[2] += ssr
@@ -436,19 +452,15 @@ def _outline_acc_kernel(p_part, ref, part_start, T_world_part, R_cw, t_cw, fx, f
     wssr = 0.0
     wsum = 0.0
     w6 = np.empty(6)
+    Rc = np.empty((3, 3))
+    tc = np.empty(3)
     for j in range(P):
         s0 = part_start[j]
         s1 = part_start[j + 1]
         if s1 <= s0:
             continue
         Rw = T_world_part[j]
-        Rc = np.empty((3, 3))
-        for a in range(3):
-            for b in range(3):
-                Rc[a, b] = R_cw[a, 0] * Rw[0, b] + R_cw[a, 1] * Rw[1, b] + R_cw[a, 2] * Rw[2, b]
-        tc = np.empty(3)
-        for a in range(3):
-            tc[a] = R_cw[a, 0] * Rw[0, 3] + R_cw[a, 1] * Rw[1, 3] + R_cw[a, 2] * Rw[2, 3] + t_cw[a]
+        _part_in_camera(R_cw, t_cw, Rw, Rc, tc)
         for k in range(s0, s1):
             px = p_part[k, 0]
             py = p_part[k, 1]
@@ -491,26 +503,7 @@ def _outline_acc_kernel(p_part, ref, part_start, T_world_part, R_cw, t_cw, fx, f
                   + w10 * stack[v0 + 1, u0, 1] + w11 * stack[v0 + 1, u0 + 1, 1])
             gy = (w00 * stack[v0, u0, 2] + w01 * stack[v0, u0 + 1, 2]
                   + w10 * stack[v0 + 1, u0, 2] + w11 * stack[v0 + 1, u0 + 1, 2])
-            ecx = gx * fx * iz
-            ecy = gy * fy * iz
-            ecz = -(gx * (u - cx) + gy * (v - cy)) * iz
-            e0 = R_cw[0, 0] * ecx + R_cw[1, 0] * ecy + R_cw[2, 0] * ecz
-            e1 = R_cw[0, 1] * ecx + R_cw[1, 1] * ecy + R_cw[2, 1] * ecz
-            e2 = R_cw[0, 2] * ecx + R_cw[1, 2] * ecy + R_cw[2, 2] * ecz
-            dx = Rw[0, 0] * px + Rw[0, 1] * py + Rw[0, 2] * pz
-            dy = Rw[1, 0] * px + Rw[1, 1] * py + Rw[1, 2] * pz
-            dz = Rw[2, 0] * px + Rw[2, 1] * py + Rw[2, 2] * pz
-            w6[0] = e0
-            w6[1] = e1
-            w6[2] = e2
-            w6[3] = dy * e2 - dz * e1
-            w6[4] = dz * e0 - dx * e2
-            w6[5] = dx * e1 - dy * e0
-            for a in range(6):
-                oa = om * w6[a]
-                vec[j, a] -= oa * r
-                for b in range(a, 6):
-                    M[j, a, b] += oa * w6[b]
+            _add_image_row(gx, gy, u, v, iz, fx, fy, cx, cy, R_cw, Rw, px, py, pz, om, r, w6, M, vec, j)
     stats[0] += part_start[P] - part_start[0]
     stats[1] += n_valid
     stats[2] += ssr
