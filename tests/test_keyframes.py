@@ -191,6 +191,25 @@ def test_an_ok_frame_keeps_its_pose_unless_the_refit_gains(monkeypatch, gain, ou
         assert pol.fails(False) == 1 and pol.since_fail(False) == 1
 
 
+@pytest.mark.parametrize("fps, status, outcome", [(60.0, STATUS_OK, "failed"), (120.0, STATUS_OK, "failed"),
+                                                  (30.0, STATUS_OK, "improved"), (60.0, STATUS_LOST, "improved")])
+def test_from_50_fps_an_ok_frame_takes_a_refit_only_when_it_recovers_the_overlap(monkeypatch, fps, status, outcome):
+    """A re-fit that raises a degraded frame's overlap but stays below the recovery bound replaces the
+    pose of a frame that is not ok, and below IMPROVE_OK_BELOW_FPS of an ok frame too; from that rate up
+    an ok frame keeps its tracked pose (measured against the truth: such re-fits were farther from it)."""
+    bound = 0.92 - kf.IOU_ACCEPT_DROP
+    before = bound - 0.05
+    pol, tracked, refitted = _decision_policy(monkeypatch, before, before + 0.02, fps=fps)
+    pose, res = pol.check(100, tracked, tracked, _frame_result(status), lost=status != STATUS_OK)
+    assert res.terms["refit"] == outcome
+    assert pose is (refitted if outcome == "improved" else tracked)
+    assert ("refit" in res.flags) == (outcome == "improved")
+    if status == STATUS_OK:
+        assert res.status == STATUS_OK
+    else:
+        assert res.status == STATUS_LOST and "refit_failed" in res.flags
+
+
 def test_a_lost_frame_is_recovered_by_a_refit_that_reaches_the_recovery_bound(monkeypatch):
     """The gain is asked of ok frames only: a lost frame's re-fit that reaches the bound recovers it,
     and a lost frame whose overlap is already there is recovered as it is, without a re-fit."""
