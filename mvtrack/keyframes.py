@@ -55,8 +55,13 @@ REFIT_EVERY = 0
 #: 0.87 in the punch, alternating between frame types), every such frame looks degraded, and accepting
 #: every re-fit that merely reaches the recovery bound replaced the flow's pose by the silhouettes'
 #: noise each 4 frames (a fit started at the truth lands 7.7 mm off on those masks, 3.8 on FFV1):
-#: measured in docs/robustness.md, Session 10.
-IOU_GAIN = 0.005
+#: measured in docs/robustness.md, Session 10. 0.005 until Session 17; then, against the truth (each
+#: re-fit's start and result in 76 harness runs, docs/robustness.md, Session 17), of the 78 re-fits of
+#: ok frames at 60-120 frames/s that gained less than 0.01 and were accepted only 26 % came out closer
+#: to it than the tracked pose (1.6 mm farther on average), those gaining 0.01-0.02 even, more a clear
+#: correction: 0.01 took the 56 harness runs from 13.33 to 12.04 mm (27 better, 8 worse; runs missing
+#: the goal 4 -> 2). Below LOW_RATE_FPS see IOU_GAIN_LOW_RATE.
+IOU_GAIN = 0.01
 #: ... or below this, whatever the recent frames did (and such a frame is never ok).
 IOU_FLOOR = 0.45
 #: A re-fit recovers the frame when its IoU is within this of the recent median ...
@@ -177,6 +182,12 @@ LOW_RATE_FPS = 50.0
 #: arm after them, 36.7 -> 13.0 mm without); at 30 frames/s 4 of 11 were closer, by up to 40 mm (a
 #: whipping limb the flow had lost), and dropping them there measured worse (24 runs 17.1 -> 18.4 mm).
 IMPROVE_OK_BELOW_FPS = LOW_RATE_FPS
+#: IOU_GAIN below LOW_RATE_FPS: at 30 frames/s the small-gain re-fits were no closer to the truth either
+#: (37 of them, 1.1 mm farther on average), yet refusing them measured worse on the 24 runs at 30
+#: frames/s (17.1 -> 19.3 mm, 11 runs better, 10 worse, 3 -> 6 missing the goal; a kept re-fit counts as
+#: a failure for the back-off, and in a whip the re-fits must chase), so the gain asked there stays
+#: Session 10's.
+IOU_GAIN_LOW_RATE = 0.005
 #: After this many failed re-fits in a row, re-fits are tried only every REFIT_BACKOFF frames.
 REFIT_MAX_FAILS = 3
 REFIT_BACKOFF = 15
@@ -699,7 +710,8 @@ class KeyFrames:
                 REFIT_MAX_MOVE + REFIT_MOVE_PER_IOU * max(0.0, mean2 - mean)
             good = mean2 >= accept and not jump and local
             # ... and an ok frame's re-fit must gain: the silhouettes' noise is no correction
-            kept = good and not not_ok and mean2 < mean + IOU_GAIN
+            gain = IOU_GAIN_LOW_RATE if low_rate else IOU_GAIN
+            kept = good and not not_ok and mean2 < mean + gain
             good = good and not kept
             # a better fit is kept even when it does not recover the frame: the next re-fit starts closer
             # -- but not one that turns the trunk round (a lost frame's re-fit may: the body seen from
@@ -707,7 +719,7 @@ class KeyFrames:
             # an improved re-fit turned the whole body by 160 degrees, 88.7 -> 65.2 mm with this rule;
             # docs/robustness.md, Session 13)
             better = (not_ok or self.fps < IMPROVE_OK_BELOW_FPS) and not jump and local \
-                and mean2 > mean + IOU_GAIN \
+                and mean2 > mean + gain \
                 and self._trunk_turn(pose, new_pose) <= REFIT_MAX_TRUNK_TURN
             if good or better:
                 pose, iou, mean = new_pose, iou2, mean2

@@ -175,12 +175,15 @@ def _frame_result(status=STATUS_OK):
     return FrameResult(status, 1.0, 1.0, 1000, 3, 10.0, [], {}, {})
 
 
-@pytest.mark.parametrize("gain, outcome", [(0.002, "kept"), (kf.IOU_GAIN, "accepted"), (0.03, "accepted")])
-def test_an_ok_frame_keeps_its_pose_unless_the_refit_gains(monkeypatch, gain, outcome):
+@pytest.mark.parametrize("fps, gain, outcome", [(60.0, 0.002, "kept"), (60.0, 0.007, "kept"),
+                                              (60.0, kf.IOU_GAIN, "accepted"), (120.0, 0.03, "accepted"),
+                                              (30.0, 0.002, "kept"), (30.0, 0.007, "accepted")])
+def test_an_ok_frame_keeps_its_pose_unless_the_refit_gains(monkeypatch, fps, gain, outcome):
     """A degraded ok frame's re-fit replaces the tracked pose only when it raises the overlap by
-    IOU_GAIN (the silhouettes' noise is no correction); a kept re-fit counts for the back-off."""
+    IOU_GAIN (the silhouettes' noise is no correction; below LOW_RATE_FPS by IOU_GAIN_LOW_RATE); a kept
+    re-fit counts for the back-off."""
     before = 0.92 - kf.IOU_DROP - 0.01          # degraded, above the recovery bound
-    pol, tracked, refitted = _decision_policy(monkeypatch, before, before + gain)
+    pol, tracked, refitted = _decision_policy(monkeypatch, before, before + gain, fps=fps)
     pose, res = pol.check(100, tracked, tracked, _frame_result(), lost=False)
     assert res.terms["refit"] == outcome
     assert pose is (tracked if outcome == "kept" else refitted)
