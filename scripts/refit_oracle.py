@@ -92,29 +92,33 @@ def run(scenario: str, codec: str, start: int, background: str) -> None:
     print(json.dumps({"mean_mm": float(np.mean([f.joint_mean_mm for f in ev.frames]))}))
 
 
-GAIN_EDGES = (0.0, 0.005, 0.0075, 0.01, 0.0125, 0.015, 0.02, 0.04, 1.0)
+#: IoU-gain buckets of the re-fits the policy took (accepted, improved); kept and failed ones: one row.
+GAIN_EDGES = (0.0, 0.01, 0.02, 0.04, 1.0)
 
 
 def summary(paths) -> None:
+    """The table of docs/robustness.md, Session 17: re-fits of frames that were ok, by frame rate,
+    outcome and IoU gain; the error change is that of the pose the policy kept when it took the re-fit,
+    else of the pose the (first) re-fit found."""
     events = []
     for p in paths:
         with open(p) as f:
-            events += [e for e in map(json.loads, f) if "outcome" in e]
-    print("| frames/s | frame | outcome | IoU gain | re-fits | mean change (mm) | median | closer |")
-    print("|---|---|---|---|---|---|---|---|")
-    for hi in (False, True):
-        for not_ok in (False, True):
-            for outcome in ("accepted", "improved", "kept", "failed"):
-                sel = [e for e in events if (e["fps"] >= 50) == hi and e["not_ok_in"] == not_ok and e["outcome"] == outcome]
-                for lo, up in zip(GAIN_EDGES[:-1], GAIN_EDGES[1:]):
-                    part = [e for e in sel if lo <= e["iou_after"] - e["iou_before"] + 1e-9 < up]
-                    if not part:
-                        continue
-                    # the pose the policy kept when it took the re-fit, else what the first re-fit found
-                    d = np.array([(e["error_kept_mm"] if outcome in ("accepted", "improved") else e["error_refits_mm"][0])
-                                  - e["error_tracked_mm"] for e in part])
-                    print(f"| {'>= 50' if hi else '< 50'} | {'not ok' if not_ok else 'ok'} | {outcome} | {lo:g}-{up:g} | "
-                          f"{len(d)} | {d.mean():+.2f} | {np.median(d):+.2f} | {(d < 0).mean():.0%} |")
+            events += [e for e in map(json.loads, f) if "outcome" in e and not e["not_ok_in"]]
+    print("| frames/s | outcome | IoU gain | re-fits | error change (mm, mean) | median | closer to the truth |")
+    print("|---|---|---|---|---|---|---|")
+    for hi in (True, False):
+        for outcome in ("accepted", "improved", "kept", "failed"):
+            sel = [e for e in events if (e["fps"] >= 50) == hi and e["outcome"] == outcome]
+            took = outcome in ("accepted", "improved")
+            groups = [(f"{lo:g}-{up:g}", [e for e in sel if lo <= e["iou_after"] - e["iou_before"] + 1e-9 < up])
+                      for lo, up in zip(GAIN_EDGES[:-1], GAIN_EDGES[1:])] if took else [("any", sel)]
+            for label, part in groups:
+                if not part:
+                    continue
+                d = np.array([(e["error_kept_mm"] if took else e["error_refits_mm"][0]) - e["error_tracked_mm"]
+                              for e in part])
+                print(f"| {'60-120' if hi else '30'} | {outcome} | {label} | {len(d)} | {d.mean():+.1f} | "
+                      f"{np.median(d):+.1f} | {(d < 0).mean():.0%} |")
 
 
 if __name__ == "__main__":
