@@ -300,6 +300,28 @@ def _robust_weight(kind, c, r):
     return 1.0
 
 
+@njit(cache=True, fastmath=True, nogil=True, inline="always")
+def image_row(gx, gy, u, v, iz, fx, fy, cx, cy, R_cw, Rw, px, py, pz):
+    """The 6 columns of one part's twist (world translation, rotation about the part's origin) in the row
+    of a residual that moves with the image gradient ``(gx, gy)`` at the projection ``(u, v)`` (``iz`` =
+    1 / depth, intrinsics ``fx, fy, cx, cy``) of the part point ``(px, py, pz)``; ``R_cw`` (3, 3) the
+    camera's rotation from world, ``Rw`` (4, 4) the part's ``T_world_part``.
+
+    Returns ``(e0, e1, e2, m0, m1, m2)``: ``e = R_cw^T (d(u,v)/d p_cam)^T g`` (the paper's E_p in world
+    axes) and the moment ``m = d x e`` of the arm ``d = R_world_part p_part``.
+    """
+    ecx = gx * fx * iz
+    ecy = gy * fy * iz
+    ecz = -(gx * (u - cx) + gy * (v - cy)) * iz
+    e0 = R_cw[0, 0] * ecx + R_cw[1, 0] * ecy + R_cw[2, 0] * ecz
+    e1 = R_cw[0, 1] * ecx + R_cw[1, 1] * ecy + R_cw[2, 1] * ecz
+    e2 = R_cw[0, 2] * ecx + R_cw[1, 2] * ecy + R_cw[2, 2] * ecz
+    dx = Rw[0, 0] * px + Rw[0, 1] * py + Rw[0, 2] * pz
+    dy = Rw[1, 0] * px + Rw[1, 1] * py + Rw[1, 2] * pz
+    dz = Rw[2, 0] * px + Rw[2, 1] * py + Rw[2, 2] * pz
+    return e0, e1, e2, dy * e2 - dz * e1, dz * e0 - dx * e2, dx * e1 - dy * e0
+
+
 @njit(cache=True, fastmath=True, nogil=True)
 def _accumulate_kernel(p_part, ref, wstat, part_start, T_world_part, R_cw, t_cw, fx, fy, cx, cy,
                        stack, robust_kind, robust_c, do_matrix, photo_prior, vis_labels, vis_stride,
@@ -402,20 +424,7 @@ def _accumulate_kernel(p_part, ref, wstat, part_start, T_world_part, R_cw, t_cw,
                   + w10 * stack[v0 + 1, u0, 1] + w11 * stack[v0 + 1, u0 + 1, 1])
             gy = (w00 * stack[v0, u0, 2] + w01 * stack[v0, u0 + 1, 2]
                   + w10 * stack[v0 + 1, u0, 2] + w11 * stack[v0 + 1, u0 + 1, 2])
-            # e_cam = (d(u,v)/d p_cam)^T g  (the paper's E_p), then into world axes
-            ecx = gx * fx * iz
-            ecy = gy * fy * iz
-            ecz = -(gx * (u - cx) + gy * (v - cy)) * iz
-            e0 = R_cw[0, 0] * ecx + R_cw[1, 0] * ecy + R_cw[2, 0] * ecz
-            e1 = R_cw[0, 1] * ecx + R_cw[1, 1] * ecy + R_cw[2, 1] * ecz
-            e2 = R_cw[0, 2] * ecx + R_cw[1, 2] * ecy + R_cw[2, 2] * ecz
-            # moment arm d = p_world - o_j = R_world_part p_part;  m = d x e
-            dx = Rw[0, 0] * px + Rw[0, 1] * py + Rw[0, 2] * pz
-            dy = Rw[1, 0] * px + Rw[1, 1] * py + Rw[1, 2] * pz
-            dz = Rw[2, 0] * px + Rw[2, 1] * py + Rw[2, 2] * pz
-            m0 = dy * e2 - dz * e1
-            m1 = dz * e0 - dx * e2
-            m2 = dx * e1 - dy * e0
+            e0, e1, e2, m0, m1, m2 = image_row(gx, gy, u, v, iz, fx, fy, cx, cy, R_cw, Rw, px, py, pz)
             oe0 = om * e0
             oe1 = om * e1
             oe2 = om * e2

@@ -344,25 +344,10 @@ def _part_in_camera(R_cw, t_cw, Rw, Rc, tc):
 
 @njit(cache=True, fastmath=True, nogil=True, inline="always")
 def _add_image_row(gx, gy, u, v, iz, fx, fy, cx, cy, R_cw, Rw, px, py, pz, om, r, w6, M, vec, j):
-    """One row of a residual ``r`` that moves with the image gradient ``(gx, gy)`` at the projection
-    ``(u, v)`` (``iz`` = 1 / depth) of the part point ``p``: its 6 columns of part ``j`` (world
-    translation, then rotation about the part's origin) into ``w6``, weighted by ``om`` into the
-    blocks ``M`` (P, 6, 6) (upper triangle) and ``vec`` (P, 6)."""
-    ecx = gx * fx * iz
-    ecy = gy * fy * iz
-    ecz = -(gx * (u - cx) + gy * (v - cy)) * iz
-    e0 = R_cw[0, 0] * ecx + R_cw[1, 0] * ecy + R_cw[2, 0] * ecz
-    e1 = R_cw[0, 1] * ecx + R_cw[1, 1] * ecy + R_cw[2, 1] * ecz
-    e2 = R_cw[0, 2] * ecx + R_cw[1, 2] * ecy + R_cw[2, 2] * ecz
-    dx = Rw[0, 0] * px + Rw[0, 1] * py + Rw[0, 2] * pz
-    dy = Rw[1, 0] * px + Rw[1, 1] * py + Rw[1, 2] * pz
-    dz = Rw[2, 0] * px + Rw[2, 1] * py + Rw[2, 2] * pz
-    w6[0] = e0
-    w6[1] = e1
-    w6[2] = e2
-    w6[3] = dy * e2 - dz * e1
-    w6[4] = dz * e0 - dx * e2
-    w6[5] = dx * e1 - dy * e0
+    """One row of a residual ``r`` that moves with the image gradient: its 6 columns of part ``j``
+    (:func:`mvtrack.equations.image_row`) into ``w6``, weighted by ``om`` into the blocks ``M`` (P, 6, 6)
+    (upper triangle) and ``vec`` (P, 6)."""
+    w6[0], w6[1], w6[2], w6[3], w6[4], w6[5] = eq.image_row(gx, gy, u, v, iz, fx, fy, cx, cy, R_cw, Rw, px, py, pz)
     for a in range(6):
         oa = om * w6[a]
         vec[j, a] -= oa * r
