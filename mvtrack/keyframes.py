@@ -173,15 +173,14 @@ REFIT_MIN_GAP = 4
 #: seeds 0-3 without a clip 16.1 -> 8.1 mm, with one 11.1 -> 5.6; the harness's 24 runs at 30 frames/s
 #: 17.9 -> 17.1. At 60 frames/s and more each rule measured worse or even on the 56 harness runs (the
 #: first 14.64 -> 15.66 mm in Session 15; the other two 13.76 -> 13.89, 3 runs better, 4 worse).
-LOW_RATE_FPS = 50.0
-#: From LOW_RATE_FPS up, a re-fit of an ok frame replaces the tracked pose only when it recovers the
+#: From this rate up, a re-fit of an ok frame replaces the tracked pose only when it recovers the
 #: overlap (``accepted``), not when it merely raises it (``improved``, which a frame that is not ok
 #: keeps: the next re-fit starts closer). Measured against the truth (docs/robustness.md, Session 17):
 #: at 60-120 frames/s the four improved re-fits of ok frames in 18 harness runs were all farther from
 #: the truth than the tracked pose (by 1.2-3.5 mm; the H.264 spin from frame 0 with the clip lost an
 #: arm after them, 36.7 -> 13.0 mm without); at 30 frames/s 4 of 11 were closer, by up to 40 mm (a
 #: whipping limb the flow had lost), and dropping them there measured worse (24 runs 17.1 -> 18.4 mm).
-IMPROVE_OK_BELOW_FPS = LOW_RATE_FPS
+LOW_RATE_FPS = 50.0
 #: IOU_GAIN below LOW_RATE_FPS: at 30 frames/s the small-gain re-fits were no closer to the truth either
 #: (37 of them, 1.1 mm farther on average), yet refusing them measured worse on the 24 runs at 30
 #: frames/s (17.1 -> 19.3 mm, 11 runs better, 10 worse, 3 -> 6 missing the goal; a kept re-fit counts as
@@ -718,7 +717,7 @@ class KeyFrames:
             # behind fits the silhouettes as well; the H.264 spin of seed 7 without a clip: at frame 112
             # an improved re-fit turned the whole body by 160 degrees, 88.7 -> 65.2 mm with this rule;
             # docs/robustness.md, Session 13)
-            better = (not_ok or self.fps < IMPROVE_OK_BELOW_FPS) and not jump and local \
+            better = (not_ok or low_rate) and not jump and local \
                 and mean2 > mean + gain \
                 and self._trunk_turn(pose, new_pose) <= REFIT_MAX_TRUNK_TURN
             if good or better:

@@ -198,7 +198,7 @@ def test_an_ok_frame_keeps_its_pose_unless_the_refit_gains(monkeypatch, fps, gai
                                                   (30.0, STATUS_OK, "improved"), (60.0, STATUS_LOST, "improved")])
 def test_from_50_fps_an_ok_frame_takes_a_refit_only_when_it_recovers_the_overlap(monkeypatch, fps, status, outcome):
     """A re-fit that raises a degraded frame's overlap but stays below the recovery bound replaces the
-    pose of a frame that is not ok, and below IMPROVE_OK_BELOW_FPS of an ok frame too; from that rate up
+    pose of a frame that is not ok, and below LOW_RATE_FPS of an ok frame too; from that rate up
     an ok frame keeps its tracked pose (measured against the truth: such re-fits were farther from it)."""
     bound = 0.92 - kf.IOU_ACCEPT_DROP
     before = bound - 0.05
