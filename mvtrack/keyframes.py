@@ -161,6 +161,15 @@ RECOVER_ITERATIONS = 12
 #: 4 of 320x240); at 240 rows a silhouette pixel is about 1.5 cm at 4 m, and the flow equations of
 #: the full-size views align the pose finer after it.
 REFIT_ROWS = 240
+#: A lost frame's second re-fit starts from the last trusted frame's pose (:attr:`KeyFrames.last_ok`)
+#: only while that frame is at most this old (s): a solve that jumped away from a frame that was ok
+#: is brought back from it, but in fast motion a pose 0.1 s old is farther from the frame than the
+#: tracked estimate (a hand at 10 m/s has moved a metre), and each such re-fit (a strong one, with
+#: the limb search after a failure) cost 0.2-0.4 s. Measured on the 78 harness runs (56 at 60-120
+#: frames/s, 24 at 30; session 18): every run tracked the same poses but one, the MJPG pitch from frame
+#: 4 with the clip (14.8 -> 6.4 mm), and the runs with long losses took half the time or less (the
+#: H.264 spin from frame 8 with the clip 14.0 -> 30.9 frames/s, the H.264 pitch 5.5-6.0 -> 7.0-7.9).
+LAST_OK_MAX_AGE_S = 0.1
 #: Frames between two re-fits of frames that are ok (the cost is bounded; a lost frame is re-fitted
 #: at once).
 REFIT_MIN_GAP = 4
@@ -280,6 +289,7 @@ class KeyFrames:
         #: runs, the masks' one-pixel tolerance then on MJPG too: frames over 100 mm 118 -> 35, 4 runs
         #: changed; docs/robustness.md, Session 12)
         self.last_ok: Pose | None = None
+        self.last_ok_frame: int | None = None   # its frame (see LAST_OK_MAX_AGE_S)
         #: per view (H, W) bool background holes, or None (see :meth:`find_holes`)
         self.holes: list | None = None
         self._dropped: set = set()   # views whose holes were dropped (their silhouettes are not used)
@@ -678,7 +688,7 @@ class KeyFrames:
             pose_before, mean_before = pose, mean
             new_pose, iou2 = self._refit(pose, masks, strong=not_ok or search, search=search)
             mean2 = _r4(np.nanmean(iou2)) if np.isfinite(iou2).any() else float("nan")
-            if not_ok and (not mean2 >= accept or turned(new_pose)) and self.last_ok is not None:
+            if not_ok and (not mean2 >= accept or turned(new_pose)) and self._last_ok_recent(frame):
                 # a solve that went astray (garbage frames, a jump): re-fit from the last ok frame's pose
                 # too (in memory only: a run resumed during a loss starts from the written pose)
                 alt, iou3 = self._refit(self.last_ok, masks, strong=True, search=search)
@@ -765,9 +775,15 @@ class KeyFrames:
         written = STATUS_LOST if (lost and res.status == STATUS_OK and "recovered" not in flags) else res.status
         if written == STATUS_OK and FLAG_MISMATCH not in flags and "silhouette_degraded" not in flags:
             self.last_ok = pose   # trusted: a frame the silhouettes call degraded is no second start
+            self.last_ok_frame = frame
         self._remember(written, frozenset(flags), dict(res.terms))
         self._drop_lost_views(frame)
         return pose, res
+
+    def _last_ok_recent(self, frame: int) -> bool:
+        """Whether :attr:`last_ok` is set and at most :data:`LAST_OK_MAX_AGE_S` before ``frame``."""
+        return self.last_ok is not None and (self.last_ok_frame is None
+                                             or frame - self.last_ok_frame <= LAST_OK_MAX_AGE_S * self.fps)
 
     def _lost_views(self) -> set[int]:
         """Views whose silhouettes have stopped matching (see :data:`VIEW_LOST_IOU`), from the records."""

@@ -356,3 +356,25 @@ def test_a_refit_that_wins_back_most_of_the_shortfall_is_a_correction(monkeypatc
     monkeypatch.setattr(pol, "_largest_move", lambda a, b: 0.5)
     pose, res = pol.check(100, tracked, tracked, _frame_result(), lost=False)
     assert res.terms["refit"] == "failed" and pose is tracked
+
+
+@pytest.mark.parametrize("fps", [30.0, 60.0, 120.0])
+def test_a_lost_frame_is_refitted_from_the_last_trusted_frame_only_while_it_is_recent(monkeypatch, fps):
+    """The second start of a lost frame's re-fit is the last trusted frame's pose only up to
+    LAST_OK_MAX_AGE_S after it (in fast motion an older pose is no closer than the tracked one, and
+    each such re-fit is a strong one): later lost frames are re-fitted from their tracked pose alone."""
+    pol, tracked, refitted = _decision_policy(monkeypatch, 0.92, 0.92, fps=fps)
+    pose, res = pol.check(100, tracked, tracked, _frame_result(), lost=False)
+    assert pol.last_ok is tracked and pol.last_ok_frame == 100
+    bound = 0.92 - kf.IOU_ACCEPT_DROP
+    starts = []
+    monkeypatch.setattr(pol, "ious", lambda pose, masks: np.full(4, bound - 0.1))
+    monkeypatch.setattr(pol, "_refit", lambda pose, masks, strong=False, search=False:
+                        (starts.append(pose), (refitted, np.full(4, bound - 0.05)))[1])
+    age = int(np.floor(kf.LAST_OK_MAX_AGE_S * fps + 1e-9))
+    assert age >= 3
+    for frame, expected in [(100 + age, [refitted, tracked]), (101 + age, [refitted])]:
+        starts.clear()
+        pose, res = pol.check(frame, tracked, refitted, _frame_result(STATUS_LOST), lost=True)
+        assert starts == expected, frame
+        assert res.status == STATUS_LOST and "refit_failed" in res.flags
