@@ -167,8 +167,9 @@ REFIT_ROWS = 240
 #: tracked estimate (a hand at 10 m/s has moved a metre), and each such re-fit (a strong one, with
 #: the limb search after a failure) cost 0.2-0.4 s. Measured on the 78 harness runs (56 at 60-120
 #: frames/s, 24 at 30; session 18): every run tracked the same poses but one, the MJPG pitch from frame
-#: 4 with the clip (14.8 -> 6.4 mm), and the runs with long losses took half the time or less (the
-#: H.264 spin from frame 8 with the clip 14.0 -> 30.9 frames/s, the H.264 pitch 5.5-6.0 -> 7.0-7.9).
+#: 4 with the clip (14.8 -> 6.4 mm), and the runs with long losses ran 1.5-2.3 times as fast (run
+#: interleaved: the H.264 pitch from frame 0 without a clip 31.2 and 20.3 s -> 12.5 and 9.7 s; the
+#: limit at 0.2 s changed no run; docs/robustness.md, Session 18).
 LAST_OK_MAX_AGE_S = 0.1
 #: Frames between two re-fits of frames that are ok (the cost is bounded; a lost frame is re-fitted
 #: at once).
