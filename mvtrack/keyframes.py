@@ -290,7 +290,7 @@ class KeyFrames:
         #: runs, the masks' one-pixel tolerance then on MJPG too: frames over 100 mm 118 -> 35, 4 runs
         #: changed; docs/robustness.md, Session 12)
         self.last_ok: Pose | None = None
-        self.last_ok_frame: int | None = None   # its frame (see LAST_OK_MAX_AGE_S)
+        self.last_ok_frame: int | None = None   # its frame (set with it; see LAST_OK_MAX_AGE_S)
         #: per view (H, W) bool background holes, or None (see :meth:`find_holes`)
         self.holes: list | None = None
         self._dropped: set = set()   # views whose holes were dropped (their silhouettes are not used)
@@ -783,8 +783,7 @@ class KeyFrames:
 
     def _last_ok_recent(self, frame: int) -> bool:
         """Whether :attr:`last_ok` is set and at most :data:`LAST_OK_MAX_AGE_S` before ``frame``."""
-        return self.last_ok is not None and (self.last_ok_frame is None
-                                             or frame - self.last_ok_frame <= LAST_OK_MAX_AGE_S * self.fps)
+        return self.last_ok is not None and frame - self.last_ok_frame <= LAST_OK_MAX_AGE_S * self.fps
 
     def _lost_views(self) -> set[int]:
         """Views whose silhouettes have stopped matching (see :data:`VIEW_LOST_IOU`), from the records."""

@@ -262,7 +262,7 @@ def test_a_bad_solve_after_an_ok_frame_may_not_turn_the_trunk(monkeypatch, lost)
     pol, previous, refitted = _decision_policy(monkeypatch, bound + 0.01, bound + 0.01)
     jumped = Pose(np.tile(np.eye(3), (12, 1, 1)), np.array([0.0, 0.02, 0.0]))
     alt = Pose(np.tile(np.eye(3), (12, 1, 1)), np.array([0.0, 0.0, 0.01]))
-    pol.last_ok = previous
+    pol.last_ok, pol.last_ok_frame = previous, 99
     starts = []
     monkeypatch.setattr(pol, "_refit", lambda pose, masks, strong=False, search=False:
                         (starts.append(pose), (refitted if pose is jumped else alt, np.full(4, bound + 0.01)))[1])
