@@ -3,8 +3,13 @@
 Errors per frame: the 3D distance (mm) of every joint centre (the origin of
 each part frame) and of every distal marker (a body marker away from its
 part's joint, e.g. hands, feet, head top), and the rotation angle (deg)
-between estimated and true ``R_world_part`` of every part. A frame is *lost*
-when its mean joint error exceeds ``threshold``.
+between estimated and true ``R_world_part`` of every part, split into its
+*swing* (the angle between the estimated and true part z axes: the bone's
+direction, as every part frame is parallel to the world's, z up, in the upright
+rest pose of CONVENTIONS.md) and its *twist* (the rotation about that axis that
+remains: a forearm's pronation, the head's turn). Joint centres and the distal
+markers of a limb lie on its axis, so its twist shows in the angles only. A
+frame is *lost* when its mean joint error exceeds ``threshold``.
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ class FrameErrors:
     marker_mean_mm: float
     marker_max_mm: float
     angle_deg: np.ndarray          # (P,)
+    swing_deg: np.ndarray          # (P,) the angle between the estimated and true z axes
+    twist_deg: np.ndarray          # (P,) the rotation about z that remains
 
 
 @dataclass
@@ -79,7 +86,10 @@ class Evaluation:
         jx = self._col("joint_max_mm")
         mm = self._col("marker_mean_mm")
         mx = self._col("marker_max_mm")
-        ang = np.array([f.angle_deg for f in self.frames]).reshape(self.n, len(self.part_names))
+        P = len(self.part_names)
+        ang = np.array([f.angle_deg for f in self.frames]).reshape(self.n, P)
+        swing = np.array([f.swing_deg for f in self.frames]).reshape(self.n, P)
+        twist = np.array([f.twist_deg for f in self.frames]).reshape(self.n, P)
         statuses: dict[str, int] = {}
         for f in self.frames:
             statuses[f.status] = statuses.get(f.status, 0) + 1
@@ -97,7 +107,10 @@ class Evaluation:
             "status_counts": statuses,
             "missing_frames": len(self.missing),
             "parts": {name: {"angle_mean_deg": float(ang[:, j].mean()) if self.n else float("nan"),
-                             "angle_max_deg": float(ang[:, j].max()) if self.n else float("nan")}
+                             "angle_max_deg": float(ang[:, j].max()) if self.n else float("nan"),
+                             "swing_mean_deg": float(swing[:, j].mean()) if self.n else float("nan"),
+                             "twist_mean_deg": float(twist[:, j].mean()) if self.n else float("nan"),
+                             "twist_max_deg": float(twist[:, j].max()) if self.n else float("nan")}
                       for j, name in enumerate(self.part_names)},
         }
 
@@ -110,12 +123,32 @@ class Evaluation:
                    "marker_max_mm": f.marker_max_mm}
             for name, a in zip(self.part_names, f.angle_deg):
                 row[f"angle_{name}_deg"] = float(a)
+            for name, a in zip(self.part_names, f.swing_deg):
+                row[f"swing_{name}_deg"] = float(a)
+            for name, a in zip(self.part_names, f.twist_deg):
+                row[f"twist_{name}_deg"] = float(a)
             out.append(row)
         return out
 
 
 def distal_markers(body: Body) -> list[tuple[str, int, np.ndarray]]:
     return [(m, j, p) for m, j, p in body.marker_list if np.linalg.norm(p) > DISTAL_MIN_OFFSET]
+
+
+def swing_twist_deg(R_est: np.ndarray, R_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(P,) swing and (P,) twist (deg) of the error ``R_true^T R_est`` ((P, 3, 3) each) of every part.
+
+    The error rotation, in the part's frame, is ``R_swing @ R_twist``: ``R_twist`` about the part's z
+    axis, ``R_swing`` about an axis perpendicular to it. The swing is the angle between the two z
+    axes (0-180); the twist is ``2 atan2(|q_z|, |q_w|)`` of the error's unit quaternion (0-180), the
+    rotation about z that remains once the z axes are aligned (undefined, 0, at a swing of 180).
+    """
+    E = np.einsum("pji,pjk->pik", R_true, R_est)
+    swing = np.degrees(np.arctan2(np.hypot(E[:, 0, 2], E[:, 1, 2]), E[:, 2, 2]))   # exact near 0 too
+    # of E's unit quaternion (w, x, y, z): 2 w z = (E10 - E01) / 2 and w^2 - z^2 = (E00 + E11) / 2, so the
+    # twist 2 atan2(|z|, |w|) is atan2(2 |w z|, w^2 - z^2) (exact near 0 and a half turn too)
+    twist = np.degrees(np.arctan2(np.abs(E[:, 1, 0] - E[:, 0, 1]), E[:, 0, 0] + E[:, 1, 1]))
+    return swing, twist
 
 
 def frame_errors(body: Body, T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float, float, float, np.ndarray]:
@@ -155,7 +188,8 @@ def evaluate(body: Body, estimate, truth, threshold: float = DEFAULT_THRESHOLD,
         Te = f.T_array(body, source_est)
         Tt = t.T_array(body, source_truth)
         jm, jx, mm, mx, ang = frame_errors(body, Te, Tt)
-        frames.append(FrameErrors(f.frame, f.status, jm, jx, mm, mx, ang))
+        swing, twist = swing_twist_deg(Te[:, :3, :3], Tt[:, :3, :3])
+        frames.append(FrameErrors(f.frame, f.status, jm, jx, mm, mx, ang, swing, twist))
     for src, ids in ((source_est, est_ids), (source_truth, truth_by)):
         if not ids:
             raise InputError(f"{src}: no complete pose line in the file")
@@ -185,9 +219,11 @@ def format_table(ev: Evaluation) -> str:
              f"{s['frames_until_loss']}" + (f" (frame {s['first_lost_frame']})" if s["first_lost_frame"] is not None else ""),
              "status                " + ", ".join(f"{k} {v}" for k, v in sorted(s["status_counts"].items())),
              "",
-             f"{'part':<14} {'angle mean':>11} {'angle max':>10}  (deg)"]
+             f"{'part':<14} {'angle mean':>11} {'angle max':>10} {'swing mean':>11} {'twist mean':>11} "
+             f"{'twist max':>10}  (deg; swing: the bone's direction, twist: about it)"]
     for name, d in s["parts"].items():
-        lines.append(f"{name:<14} {d['angle_mean_deg']:>11.2f} {d['angle_max_deg']:>10.2f}")
+        lines.append(f"{name:<14} {d['angle_mean_deg']:>11.2f} {d['angle_max_deg']:>10.2f} {d['swing_mean_deg']:>11.2f} "
+                     f"{d['twist_mean_deg']:>11.2f} {d['twist_max_deg']:>10.2f}")
     return "\n".join(lines)
 
 

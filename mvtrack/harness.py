@@ -310,6 +310,8 @@ class Run:
     seconds: float
     fps: float
     mean_timings: dict
+    swing_deg: np.ndarray | None = None   # (F, P) per frame and part (mvtrack.evaluate.swing_twist_deg)
+    twist_deg: np.ndarray | None = None   # (F, P)
 
     def summary(self, last: int | None = None) -> dict:
         jm = self.joint_mean_mm
@@ -321,6 +323,9 @@ class Run:
                "not_ok": int(sum(s != "ok" for s in self.status)), "fps": round(self.fps, 1)}
         if last:
             out[f"mean_last{last}_mm"] = float(np.mean(jm[-last:]))
+        if self.twist_deg is not None and len(self.twist_deg):   # mean over the frames and the parts
+            out["swing_mean_deg"] = float(np.mean(self.swing_deg))
+            out["twist_mean_deg"] = float(np.mean(self.twist_deg))
         return out
 
 
@@ -339,7 +344,8 @@ def run(rec: Recording, options, name: str = "", background: str = "clip", frame
     ev = evaluate(rec.body, sink.frames, rec.truth[: len(vid)])
     return Run(name, np.array([f.frame for f in ev.frames]), np.array([f.joint_mean_mm for f in ev.frames]),
                np.array([f.joint_max_mm for f in ev.frames]), [f.status for f in ev.frames], summ.seconds,
-               summ.fps, summ.mean_timings)
+               summ.fps, summ.mean_timings, np.array([f.swing_deg for f in ev.frames]),
+               np.array([f.twist_deg for f in ev.frames]))
 
 
 # ---------------------------------------------------------------------------
@@ -431,7 +437,7 @@ def format_table(rows: list[tuple[str, str, dict]]) -> str:
     keys = ["frames", "mean_mm", "worst_frame_mm", "max_joint_mm", "frames_to_loss", "frames_over_100mm",
             "not_ok", "fps"]
     extra = sorted({k for _, _, s in rows for k in s if k.startswith("mean_last")})
-    keys += extra
+    keys += extra + [k for k in ("swing_mean_deg", "twist_mean_deg") if any(k in s for _, _, s in rows)]
     head = "| recording | configuration | " + " | ".join(keys) + " |"
     lines = [head, "|" + "---|" * (len(keys) + 2)]
     for rec, cfg, s in rows:

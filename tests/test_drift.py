@@ -54,6 +54,15 @@ def test_absolute_terms_remove_an_initial_error_the_increments_keep(rec):
     assert np.mean(e_on[-16:]) < 12.0                      # ... and keep it away
     assert np.mean(e_off) > 2.0 * np.mean(e_on), (np.mean(e_off), np.mean(e_on))
     assert all(s == "ok" for s in anchored.status)
+    # the angles' split per frame and part, the first frame's from the given start
+    from mvtrack.evaluate import swing_twist_deg
+
+    sw0, tw0 = swing_twist_deg(rec.init_T[:, :3, :3], rec.truth[0].T_array(rec.body)[:, :3, :3])
+    assert anchored.twist_deg.shape == (len(rec.frames), len(rec.body.names))
+    assert anchored.twist_deg[0] == pytest.approx(tw0) and anchored.swing_deg[0] == pytest.approx(sw0)
+    summ = anchored.summary()
+    assert summ["twist_mean_deg"] == pytest.approx(anchored.twist_deg.mean())
+    assert "twist_mean_deg" in H.format_table([("rec", "defaults", summ)]).splitlines()[0]
 
 
 def test_refit_recovers_a_lost_track(rec):

@@ -53,6 +53,45 @@ def test_known_offsets(body):
     assert s["joint_max_mm"] == pytest.approx(200.0)
 
 
+def test_swing_and_twist_split_the_angle_about_the_part_axis(body):
+    """A turn about the part's own z axis is all twist, one about x all swing; composed, each keeps
+    its own angle (swing then twist in the part's frame), and the split agrees with scipy's."""
+    from scipy.spatial.transform import Rotation
+
+    from mvtrack.evaluate import swing_twist_deg
+    from mvtrack.rotations import rot_z
+
+    rng = np.random.default_rng(3)
+    T = forward_kinematics(body, apply_increment(body, rest_pose(body), rng.normal(0, 0.4, body.layout.n)))
+    R_true = T[:, :3, :3]
+    P = len(R_true)
+    cases = {"twist": (rot_z(np.deg2rad(70.0)), 0.0, 70.0), "swing": (rot_x(np.deg2rad(25.0)), 25.0, 0.0),
+             "both": (rot_x(np.deg2rad(25.0)) @ rot_z(np.deg2rad(-130.0)), 25.0, 130.0),
+             "half turn": (rot_z(np.pi), 0.0, 180.0)}
+    for name, (E, swing_want, twist_want) in cases.items():
+        R_est = R_true @ E                       # the error in each part's own frame
+        swing, twist = swing_twist_deg(R_est, R_true)
+        assert swing == pytest.approx(np.full(P, swing_want), abs=1e-6), name
+        assert twist == pytest.approx(np.full(P, twist_want), abs=1e-6), name
+    # random errors: the twist is the angle of scipy's twist factor (quaternion's w and z, renormalised)
+    E = Rotation.random(P, random_state=5).as_matrix()
+    swing, twist = swing_twist_deg(R_true @ E, R_true)
+    q = Rotation.from_matrix(E).as_quat()        # x, y, z, w
+    want = np.degrees(2 * np.arctan2(np.abs(q[:, 2]), np.abs(q[:, 3])))
+    assert twist == pytest.approx(want, abs=1e-6)
+    assert swing == pytest.approx(np.degrees(np.arccos(E[:, 2, 2])), abs=1e-6)
+    # through evaluate: the summary's and the CSV rows' columns
+    est = T.copy()
+    j = body.index["forearm_l"]
+    est[j, :3, :3] = R_true[j] @ rot_z(np.deg2rad(40.0))
+    ev = evaluate(body, frames_of(body, [est]), frames_of(body, [T]))
+    part = ev.summary()["parts"]["forearm_l"]
+    assert part["twist_mean_deg"] == pytest.approx(40.0, abs=1e-6) and part["swing_mean_deg"] < 1e-5
+    assert part["angle_mean_deg"] == pytest.approx(40.0, abs=1e-5)
+    assert ev.rows()[0]["twist_forearm_l_deg"] == pytest.approx(40.0, abs=1e-6)
+    assert ev.frames[0].joint_max_mm < 1e-9      # a twist moves no joint centre
+
+
 def test_distal_markers_exclude_joint_markers(body):
     names = [m for m, _, _ in distal_markers(body)]
     assert "hand_r" in names and "foot_l" in names and "head_top" in names
