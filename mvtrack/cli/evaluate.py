@@ -28,9 +28,10 @@ def evaluate_cmd(poses, truth, body_path, threshold, csv_path, plot_path, as_jso
     """Compare tracked POSES with ground-truth TRUTH (both pose .jsonl; - for stdin).
 
     Prints the mean and max 3D error (mm) of the joint centres and the distal
-    markers (hands, feet, head top, ...), per-part rotation errors (deg), and
-    the number of frames until the first loss (mean joint error above
-    --threshold).
+    markers (hands, feet, head top, ...), per-part rotation errors (deg; split
+    into the swing of the part's z axis, the bone's direction, and the twist
+    about it), and the number of frames until the first loss (mean joint error
+    above --threshold).
     """
     from ..body import load_body
     from ..evaluate import evaluate, format_table, plot
