@@ -320,6 +320,8 @@ class Run:
                "max_joint_mm": float(np.max(self.joint_max_mm)),
                "frames_to_loss": int(lost[0]) if lost.size else None,
                "frames_over_100mm": int(lost.size),
+               # frames whose worst joint centre (not the mean) is over the loss distance
+               "frames_joint_over_100mm": int(np.count_nonzero(~(self.joint_max_mm <= 1e3 * LOSS_M))),
                "not_ok": int(sum(s != "ok" for s in self.status)), "fps": round(self.fps, 1)}
         if last:
             out[f"mean_last{last}_mm"] = float(np.mean(jm[-last:]))

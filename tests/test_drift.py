@@ -106,6 +106,7 @@ def test_harness_plot_and_table(tmp_path):
     assert out.stat().st_size > 10_000
     s = runs[1].summary(last=10)
     assert s["frames_to_loss"] == 24 and s["frames_over_100mm"] == 26 and s["mean_last10_mm"] > 150
+    assert s["frames_joint_over_100mm"] == 38     # worst joint 10 + 400 k / 49 mm over 100 from k = 12
     table = H.format_table([("rec", r.name, r.summary()) for r in runs])
     assert table.count("\n") == 3 and "frames_to_loss" in table
 
