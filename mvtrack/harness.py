@@ -60,13 +60,15 @@ class Scenario:
     codec: str = "ffv1"
     blur: int = BLUR
     noise: float = NOISE
+    shadow: float = 0.0   # the subject's cast shadow on the floor (mvtrack.shadows; 0: none)
 
     def sim_options(self):
-        from .simulate import SimOptions
+        from .simulate import Appearance, SimOptions
 
         codec = "ffv1" if self.codec in TRANSCODED else self.codec   # transcoded after (ensure_recording)
         return SimOptions(motion=self.motion, n_frames=self.frames, fps=self.fps, seed=self.seed, blur=self.blur,
-                          noise=self.noise, calibration="none", codec=codec)
+                          noise=self.noise, calibration="none", codec=codec,
+                          appearance=Appearance(shadow=self.shadow))
 
 
 #: Codecs OpenCV's wheels cannot write: the recording is simulated lossless and transcoded with an
@@ -166,7 +168,10 @@ def background_of(config: str) -> str:
 
 
 def _settings_key(sc: Scenario) -> dict:
-    return asdict(sc)
+    key = asdict(sc)
+    if not sc.shadow:   # recordings simulated before shadows existed stay valid
+        del key["shadow"]
+    return key
 
 
 def ensure_recording(sc: Scenario, root: str = DEFAULT_DATA) -> str:

@@ -35,7 +35,8 @@ directional light for the lambert shading), numpy stays the default. A distorted
 pinhole view which is then distorted with ``cv2.remap`` (each distorted pixel
 looks up its undistorted location), so the video is what a real lens gives.
 Motion blur averages sub-frame renders over the shutter time; sensor noise is
-Gaussian. Everything random is drawn from generators spawned from one seed
+Gaussian. ``Appearance.shadow`` casts the subject's shadow on the floor along the room's
+light (:mod:`mvtrack.shadows`; the numpy renderer only); the background clip stays empty. Everything random is drawn from generators spawned from one seed
 (motion, appearance, noise, calibration): the same seed gives the same files.
 """
 
@@ -202,6 +203,7 @@ class Appearance:
     background: str = "room"     # room | plain
     texture_mode: str = "outfit"  # outfit | parts
     texture_image: str | None = None
+    shadow: float = 0.0           # cast shadow on the floor: the light its core removes (0: none)
 
 
 class Scene:
@@ -231,6 +233,10 @@ class Scene:
             raise InputError(f"shading: expected one of {', '.join(tex.SHADING)}, got {appearance.shading!r}")
         if appearance.background not in ("room", "plain"):
             raise InputError(f"background: expected room or plain, got {appearance.background!r}")
+        if not 0.0 <= appearance.shadow < 1.0:
+            raise InputError(f"shadow: expected a strength in [0, 1), got {appearance.shadow!r}")
+        if appearance.shadow > 0 and renderer != "numpy":
+            raise InputError("shadow: cast shadows are drawn by the numpy renderer only (--renderer numpy)")
         self.body = body
         self.cameras = tuple(cameras)
         self.appearance = appearance
@@ -259,6 +265,13 @@ class Scene:
             self.backgrounds = [np.asarray(b, np.float64) for b in self.color.backgrounds]
             return
         self.renderer = Renderer(body, self.pinholes, backend=backend)
+        self.shadow = None
+        self._shadow_of = (None, None)  # (pose bytes, coverage): the views of one pose share it
+        if appearance.shadow > 0:
+            from .shadows import FloorShadow
+
+            self.shadow = FloorShadow([p.vertices for p in body.parts], [p.faces for p in body.parts],
+                                      self.pinholes, self.room.half)
         if appearance.background == "plain":
             self.backgrounds = [np.broadcast_to(np.array(PLAIN_BACKGROUND), (c.height, c.width, 3)).copy()
                                 for c in self.pinholes]
@@ -290,6 +303,11 @@ class Scene:
         labels, depth = self.renderer.render(T_world_part, i)
         cam = self.pinholes[i]
         img = self.backgrounds[i].copy()
+        if self.shadow is not None:
+            key = np.asarray(T_world_part, float).tobytes()
+            if self._shadow_of[0] != key:
+                self._shadow_of = (key, self.shadow.coverage(T_world_part))
+            img *= self.shadow.factors(i, self._shadow_of[1], self.appearance.shadow)[..., None]
         v, u = np.nonzero(labels)
         if len(u):
             p_cam = backproject(cam.K, np.stack([u, v], axis=1), depth[v, u])

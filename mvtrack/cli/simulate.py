@@ -89,6 +89,9 @@ def _human(n: int) -> str:
               show_default=True, help="Shirt and trousers, or a different pattern on every part.")
 @click.option("--texture-image", type=click.Path(dir_okay=False, exists=True),
               help="An image file wrapped round the clothed parts instead of patterns.")
+@click.option("--shadow", type=click.FloatRange(min=0.0, max=1.0, max_open=True), default=0.0, show_default=True,
+              help="The subject's cast shadow on the floor: the fraction of the floor's light its core "
+                   "removes (0: none; 0.43: the room's light blocked entirely).")
 @click.option("--calibration", type=click.Choice(["chessboard", "charuco", "none"]), default="chessboard",
               show_default=True, help="Also record a calibration board moved through the volume.")
 @click.option("--calib-frames", type=click.IntRange(min=1), default=40, show_default=True)
@@ -102,7 +105,7 @@ def _human(n: int) -> str:
                    "through GL; --backend egl|osmesa picks its GL platform).")
 def simulate_cmd(out_dir, motion, bvh_map, n_frames, fps, speed, n_cameras, size, radius, height, fov, dist,
                  rig_path, layout, body_path, codec, seed, noise, blur, shading, background, texture_mode,
-                 texture_image, calibration, calib_frames, background_frames, save_labels, backend, renderer):
+                 texture_image, shadow, calibration, calib_frames, background_frames, save_labels, backend, renderer):
     """Write a synthetic multi-view recording of a textured subject with its ground truth.
 
     \b
@@ -117,13 +120,13 @@ def simulate_cmd(out_dir, motion, bvh_map, n_frames, fps, speed, n_cameras, size
     from ..simulate import Appearance, SimOptions, simulate
 
     for hint, v in (("--fps", fps), ("--speed", speed), ("--radius", radius), ("--height", height),
-                    ("--fov", fov), ("--noise", noise), ("--blur", blur)):
+                    ("--fov", fov), ("--noise", noise), ("--blur", blur), ("--shadow", shadow)):
         if isinstance(v, float) and v != v:  # NaN passes click's FloatRange
             raise click.BadParameter("expected a number, got nan", param_hint=hint)
     opts = SimOptions(motion=motion, n_frames=n_frames, fps=fps, speed=speed, bvh_map=bvh_map, body=body_path,
                       rig=rig_path, n_cameras=n_cameras, size=_size(size), radius=radius, height=height, fov=fov,
                       dist=_dist(dist), layout=layout, codec=codec, seed=seed, noise=noise, blur=blur,
-                      appearance=Appearance(shading, background, texture_mode, texture_image),
+                      appearance=Appearance(shading, background, texture_mode, texture_image, shadow),
                       calibration=calibration, calib_frames=calib_frames, save_labels=save_labels,
                       background_frames=background_frames, backend=backend, renderer=renderer)
     bar = None
