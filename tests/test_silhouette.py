@@ -270,3 +270,61 @@ def test_mad_to_sigma_is_the_normal_consistency_factor(rng):
     x = rng.normal(3.0, 2.5, 200_000)
     assert MAD_TO_SIGMA * np.median(np.abs(x - np.median(x))) == pytest.approx(2.5, rel=0.01)
     assert anchors.MAD_TO_SIGMA is partcolours.MAD_TO_SIGMA is silhouette.MAD_TO_SIGMA is tracker.MAD_TO_SIGMA
+
+
+def _shadow_left_scene(rng):
+    """A background that holds a cast shadow (a median of a subject standing in place) and a frame
+    after the subject moved: the floor the shadow left is brighter than the model."""
+    bg = textured_background(rng, 0.0)
+    held = np.zeros((H, W), bool)
+    held[200:235, 100:260] = True                        # the shadow the background model holds
+    model_img = bg.copy()
+    model_img[held] *= 0.6
+    truth = person_mask()
+    img = bg.copy()                                      # the shadow has gone ...
+    img[truth] = bg[truth] * 1.5                         # ... and the subject is brighter, same hue
+    img[190:200, 60:90] = (40, 200, 90)                  # an object of another colour
+    frame = np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+    return model_img.astype(np.float32), frame, held, truth
+
+
+def test_a_recordings_background_takes_a_shadows_brightening_for_background(rng):
+    model_img, frame, held, truth = _shadow_left_scene(rng)
+    clip = foreground_mask(frame, Background(model_img))
+    own = foreground_mask(frame, Background(model_img, from_recording=True))
+    left = held & ~truth
+    assert clip[left].mean() > 0.9                       # a clip's model: the brightening is foreground
+    assert own[left].mean() < 0.02                       # the recording's own: the shadow has left
+    assert own[190:200, 60:90].mean() > 0.9              # another colour is foreground whatever its brightness
+    # the cost, as documented: a brighter subject with the background's chromaticity is missed
+    assert clip[truth].mean() > 0.9 and own[truth].mean() < 0.1
+
+
+def test_options_for_a_recordings_background_mirror_the_shadow_bound():
+    from mvtrack.silhouette import options_for
+
+    colour = np.zeros((4, 4, 3), np.float32)
+    colour[..., 2] = 50.0
+    grey = np.full((4, 4, 3), 50.0, np.float32)
+    opt = SilhouetteOptions(shadow_min_brightness=0.5)
+    assert options_for(Background(colour), opt) is opt
+    own = options_for(Background(colour, from_recording=True), opt)
+    assert own.unshadow_max_brightness == pytest.approx(2.0)
+    assert own == SilhouetteOptions(shadow_min_brightness=0.5, unshadow_max_brightness=2.0)
+    off = SilhouetteOptions(shadow_min_brightness=1.0)   # shadows disabled: nothing to mirror
+    assert options_for(Background(colour, from_recording=True), off) is off
+    # a grey view's changes are all along its colour: the rule would hide every brightening
+    assert options_for(Background(grey, from_recording=True), opt) is opt
+    assert background_from_frames([np.zeros((4, 4, 3), np.uint8)] * 3, from_recording=True).from_recording
+    assert not background_from_frames([np.zeros((4, 4, 3), np.uint8)] * 3).from_recording
+
+
+def test_brightening_past_the_mirrored_bound_is_foreground(rng):
+    bg = textured_background(rng, 0.0)
+    frame = bg.copy()
+    patch = np.zeros((H, W), bool)
+    patch[100:140, 100:140] = True
+    frame[patch] *= 2.1                                  # past 1 / 0.55 = 1.82
+    frame = np.clip(frame + rng.normal(0, 2.0, frame.shape), 0, 255).astype(np.uint8)
+    own = foreground_mask(frame, Background((bg * 0.8).astype(np.float32), from_recording=True))
+    assert own[patch].mean() > 0.9 and own[~patch].mean() < 0.01
