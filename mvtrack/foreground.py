@@ -123,9 +123,6 @@ class ForegroundModel:
     """
 
     def __init__(self, background: Background, options: SilhouetteOptions = SilhouetteOptions()):
-        from .silhouette import options_for
-
-        options = options_for(background, options)
         self.options = options
         B = np.ascontiguousarray(background.mean, np.float32)
         self.mean = B
@@ -229,7 +226,7 @@ def foreground_models(backgrounds: Sequence[Background], undistorters=None,
             und = undistorters[i]
             mean = und(np.ascontiguousarray(bg.mean, np.float32))
             sigma = None if bg.sigma is None else und(np.ascontiguousarray(bg.sigma, np.float32))
-            bg = Background(mean, sigma, bg.from_recording)
+            bg = Background(mean, sigma)
         out.append(ForegroundModel(bg, per_view[i]))
     return out
 
@@ -254,7 +251,7 @@ def _read_split(rig, paths, indices, stop=None, parts: int | None = None) -> lis
 
 
 def backgrounds_from_video(rig, paths, n_samples: int | None = None, max_scan: int = 300,
-                           stop=None, from_recording: bool = False) -> list[Background]:
+                           stop=None) -> list[Background]:
     """Per camera temporal-median background of frames sampled evenly across the video(s).
 
     Each sample is the frame a seek to it reads (:func:`mvtrack.video.read_frames_at`: samples
@@ -272,8 +269,6 @@ def backgrounds_from_video(rig, paths, n_samples: int | None = None, max_scan: i
         max_scan: frames read when the length is unknown.
         stop: a :class:`threading.Event`; once set, the sampling ends and ``[]`` is returned
             (a background nobody waits for).
-        from_recording: ``paths`` is the subject's recording, not a clip of the empty scene
-            (:attr:`mvtrack.silhouette.Background.from_recording`).
 
     Raises:
         VideoError: no frame could be read.
@@ -303,4 +298,4 @@ def backgrounds_from_video(rig, paths, n_samples: int | None = None, max_scan: i
         return []
     if not frames:
         raise VideoError(f"{paths[0]}: no frame to build the background from")
-    return [background_from_frames([f[c] for f in frames], from_recording) for c in range(len(rig.cameras))]
+    return [background_from_frames([f[c] for f in frames]) for c in range(len(rig.cameras))]

@@ -291,7 +291,7 @@ def backgrounds(rec: Recording, kind: str = "clip"):
             path = recording_video(rec.folder)
         else:
             raise ValueError(f"background: clip or median, got {kind!r}")
-        rec.backgrounds[kind] = backgrounds_from_video(rec.rig, [path], from_recording=kind == "median")
+        rec.backgrounds[kind] = backgrounds_from_video(rec.rig, [path])
     return rec.backgrounds[kind]
 
 

@@ -194,7 +194,7 @@ class HoleFiller:
                 hole = np.zeros(self._shape[vi], bool)
                 hole.reshape(-1)[idx[~self._filled[vi]]] = True
                 new.append((index + FILL_LAG, vi,
-                            ForegroundModel(Background(mean, sigma, True), model.options), hole if hole.any() else None))
+                            ForegroundModel(Background(mean, sigma), model.options), hole if hole.any() else None))
         with self._cond:
             self._entries.extend(new)
             self._prune()

@@ -468,8 +468,8 @@ class KeyFrames:
             opts = fg.options
             if opts.edge_fraction > 0:
                 opts = replace(opts, min_difference=_first_frame_min_difference(opts), halo_luma=FIRST_FRAME_HALO_LUMA)
-            anchors.foreground[vi] = ForegroundModel(Background(np.ascontiguousarray(und[vi], np.float32),
-                                                                from_recording=True), opts)
+            anchors.foreground[vi] = ForegroundModel(Background(np.ascontiguousarray(und[vi], np.float32)),
+                                                     opts)
             holes.append(cv2.dilate(model.astype(np.uint8), _disc(FIRST_FRAME_HOLE_PX * scale)).astype(bool))
             log.info("track: %s: the background model holds the subject (%.0f%% of the model at the first frame "
                      "is foreground): its background is the first frame outside the subject", tr.cameras[vi].name,

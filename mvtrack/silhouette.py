@@ -14,7 +14,7 @@ Pure array functions (no video I/O): the CLI reads the frames.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Sequence
 
 import cv2
@@ -119,62 +119,14 @@ class Background:
         mean: (H, W, 3) float32 BGR background colour.
         sigma: (H, W) float32 per-pixel noise (grey levels), or None when the
             model came from a single frame (the noise is then estimated per image).
-        from_recording: the model was estimated from the recording itself (its
-            temporal median, or its first frame outside the subject), not from a
-            clip of the empty scene: it may hold the subject's shadow, so its masks
-            take a shadow's brightening for background too (:func:`options_for`).
     """
 
     mean: np.ndarray
     sigma: np.ndarray | None = None
-    from_recording: bool = False
 
     @property
     def shape(self) -> tuple[int, int]:
         return self.mean.shape[:2]
-
-
-#: A background whose channels differ by at most this (grey levels) at 99 % of its pixels is grey (a
-#: monochrome camera's video, stored as colour: JPEG's colour conversion leaves 2 levels; a colour
-#: camera's noise alone more).
-GREY_SPREAD = 4.0
-
-
-def has_colour(background: Background) -> bool:
-    """Whether a background model has colour (a grey video's views have equal channels)."""
-    m = np.asarray(background.mean, np.float32)
-    if m.ndim != 3 or m.shape[2] != 3:
-        return False
-    spread = np.maximum(np.abs(m[..., 0] - m[..., 1]), np.abs(m[..., 1] - m[..., 2]))[::2, ::2]
-    return float(np.percentile(spread, 99)) > GREY_SPREAD
-
-
-def options_for(background: Background, options: SilhouetteOptions) -> SilhouetteOptions:
-    """The options a background's masks use: of a colour background estimated from the recording
-    itself (:attr:`Background.from_recording`) a brightening with its chromaticity up to the inverse
-    of the shadow's brightness (:attr:`SilhouetteOptions.unshadow_max_brightness`) is background.
-
-    A temporal median of a subject who stays in place, or the first frame outside the subject, holds
-    the subject's shadow on the floor; once the subject moves, the floor the shadow leaves is brighter
-    than the model and, without this, foreground. Measured on the harness's recordings with the
-    simulator's cast shadow (``--shadow 0.43``; masks against the true silhouettes every 10th frame
-    outside the first frame's subject, the first frame as the background): IoU 0.457 -> 0.763 on
-    the kick and 0.425 -> 0.785 on the punch, as without a shadow (0.764, 0.786); on recordings
-    without a shadow the masks lost at most 0.0002 on FFV1 and gained on lossy video (MJPG punch
-    0.650 -> 0.687). The cost: a subject brighter than the background with its
-    chromaticity (a white shirt before a grey wall) is missed where the median shows that wall; a
-    clip of the empty scene has no shadow and keeps the rule off, and so does a grey view (a
-    monochrome camera's), where every change is one of brightness alone (docs/robustness.md,
-    Session 20).
-    """
-    if not background.from_recording or options.shadow_min_brightness >= 1.0:
-        return options
-    if options.unshadow_max_brightness < 1.0 / options.shadow_min_brightness and not has_colour(background):
-        return options
-    unshadow = 1.0 / options.shadow_min_brightness
-    if options.unshadow_max_brightness >= unshadow:
-        return options
-    return replace(options, unshadow_max_brightness=unshadow)
 
 
 def sample_indices(n_frames: int, n_samples: int = MEDIAN_SAMPLES) -> list[int]:
@@ -229,13 +181,11 @@ def _median_mad_kernel(stack, med, mad):
             mad[v, u] = worst
 
 
-def background_from_frames(frames: Sequence[np.ndarray], from_recording: bool = False) -> Background:
+def background_from_frames(frames: Sequence[np.ndarray]) -> Background:
     """Per-pixel temporal median of ``frames`` (each (H, W, 3) uint8) of one view.
 
     With several frames the per-pixel noise is their median absolute
     deviation (a moving subject does not inflate it where it passes rarely).
-    ``from_recording``: the frames are the subject's recording, not a clip of
-    the empty scene (:attr:`Background.from_recording`).
     """
     if len(frames) == 0:
         raise InputError("background: no frames")
@@ -246,11 +196,11 @@ def background_from_frames(frames: Sequence[np.ndarray], from_recording: bool = 
     if stack.ndim != 4 or stack.shape[-1] != 3:
         raise InputError(f"background: expected (H, W, 3) colour frames, got {stack.shape[1:]}")
     if len(frames) < 3:
-        return Background(np.median(stack, axis=0).astype(np.float32), None, from_recording)
+        return Background(np.median(stack, axis=0).astype(np.float32), None)
     med = np.empty(stack.shape[1:], np.float32)
     mad = np.empty(stack.shape[1:3], np.float32)
     _median_mad_kernel(stack, med, mad)
-    return Background(med, (MAD_TO_SIGMA * mad).astype(np.float32), from_recording)
+    return Background(med, (MAD_TO_SIGMA * mad).astype(np.float32))
 
 
 def colour_distortion(frame: np.ndarray, bg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -342,7 +292,6 @@ def _score_and_mean(frame: np.ndarray, background: Background, options: Silhouet
     if frame.shape[:2] != background.shape:
         raise InputError(f"background is {background.shape[1]}x{background.shape[0]}, "
                          f"the frame {frame.shape[1]}x{frame.shape[0]}")
-    options = options_for(background, options)
     mean = gained_mean(frame, background, options)
     alpha, cd = colour_distortion(frame, mean)
     if background.sigma is None:

@@ -278,6 +278,20 @@ class FrameResult:
                 **({"terms": self.terms} if self.terms else {})}
 
 
+#: A background whose channels differ by at most this (grey levels) at 99 % of its pixels is grey (a
+#: monochrome camera's video, stored as colour: JPEG's colour conversion leaves 2 levels; a colour
+#: camera's noise alone more).
+GREY_SPREAD = 4.0
+
+
+def _has_colour(background) -> bool:
+    """Whether a background model has colour (a grey video's views have equal channels)."""
+    m = np.asarray(background.mean, np.float32)
+    if m.ndim != 3 or m.shape[2] != 3:
+        return False
+    spread = np.maximum(np.abs(m[..., 0] - m[..., 1]), np.abs(m[..., 1] - m[..., 2]))[::2, ::2]
+    return float(np.percentile(spread, 99)) > GREY_SPREAD
+
 
 # ---------------------------------------------------------------------------
 # fast pose arithmetic (vectorised versions of kinematics.apply_increment / FK)
@@ -481,13 +495,13 @@ class Tracker:
         if options.silhouette or bool(options.template) or options.refit or options.edges:
             from .anchors import Anchors, CachedRenderer
             from .foreground import foreground_models
-            from .silhouette import INTER_FRAME_SHIFT_PX, SilhouetteOptions, has_colour
+            from .silhouette import INTER_FRAME_SHIFT_PX, SilhouetteOptions
 
             # the halo of lossy colour video (a grey view has no chroma to bleed), and the ringing of
             # inter-frame codecs on the background's edges (SilhouetteOptions.shift_px)
             lossy = SilhouetteOptions(shift_px=INTER_FRAME_SHIFT_PX if options.inter_frame_video else 0)
             fg = None if backgrounds is None else foreground_models(
-                backgrounds, self.undistort, [lossy if options.lossy_video and has_colour(b)
+                backgrounds, self.undistort, [lossy if options.lossy_video and _has_colour(b)
                                               else SilhouetteOptions(edge_fraction=0.0)
                                               for b in backgrounds])
             self.renderer = CachedRenderer(self.renderer)  # renders at one pose are shared by the terms

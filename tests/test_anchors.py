@@ -18,7 +18,7 @@ from mvtrack import silterms as ST
 from mvtrack.imageops import bilinear
 from mvtrack.kinematics import apply_increment, forward_kinematics, pose_from_world, rest_pose
 from mvtrack.silhouette import (INTER_FRAME_SHIFT_PX, Background, SilhouetteOptions, clean_mask, foreground_mask, iou,
-                                background_from_frames, raw_foreground, signed_distance)
+                                raw_foreground, signed_distance)
 
 
 def _pose(body, rng, scale=0.2):
@@ -325,31 +325,6 @@ def test_foreground_tolerates_a_background_one_pixel_off(rng):
             assert np.count_nonzero(raw & edges) < 0.01 * edges.sum()
             assert iou(fast.mask(view), body) > 0.97
     assert SilhouetteOptions().shift_px == 0 and INTER_FRAME_SHIFT_PX == 1
-
-
-def test_fast_masks_of_a_recordings_background_equal_silhouettes(rng):
-    """The numba score with the shadow's brightening taken for background (a background estimated
-    from the recording, :func:`mvtrack.silhouette.options_for`) equals the numpy one, bit for bit."""
-    H, W = 120, 160
-    uu, vv = np.meshgrid(np.arange(W), np.arange(H))
-    bg = np.stack([90 + 40 * np.sin(uu / 9.0), 80 + 30 * np.cos(vv / 7.0), 120 + 0 * uu], 2).astype(np.float32)
-    held = (vv > 90) & (uu > 30) & (uu < 130)
-    model_img = bg.copy()
-    model_img[held] *= 0.6
-    frames = [np.clip(model_img + rng.normal(0, 2, bg.shape), 0, 255).astype(np.uint8) for _ in range(5)]
-    view = np.clip(bg + rng.normal(0, 2, bg.shape), 0, 255).astype(np.uint8)
-    body = ((uu - 80) / 15.0) ** 2 + ((vv - 50) / 35.0) ** 2 < 1
-    view[body] = (40, 200, 90)
-    for from_recording in (False, True):
-        model = background_from_frames(frames, from_recording)
-        for shift in (0, 1):
-            opt = SilhouetteOptions(shift_px=shift)
-            fast = FG.ForegroundModel(model, opt)
-            assert fast.options.unshadow_max_brightness == (1 / 0.55 if from_recording else 1.0)
-            assert np.array_equal(fast.raw(view).astype(bool), raw_foreground(view, model, opt))
-            assert np.array_equal(fast.mask(view), foreground_mask(view, model, opt))
-            left = held & ~body
-            assert (fast.mask(view)[left].mean() < 0.02) == from_recording
 
 
 def test_distance_field_pyramid(rng):

@@ -166,9 +166,8 @@ def test_a_first_frame_background_of_lossy_colour_video_ignores_smaller_differen
     kf.find_holes(views, T)
     want = K.FIRST_FRAME_LOSSY_MIN_DIFF if lossy else SilhouetteOptions().min_difference
     assert [f.options.min_difference for f in tr.anchors.foreground] == [want] * len(cams)
-    # a patch whose colour is 16 grey levels off each pixel's, across its colour (a brightening along it
-    # is a shadow that left, to a background taken from the recording), away from the subject:
-    # foreground only on lossless video
+    # a patch 16 grey levels brighter (along each pixel's colour) away from the subject: foreground
+    # only on lossless video
     fracs = []
     for f, v, (lab, _) in zip(tr.anchors.foreground, views, renders):
         patch = np.zeros(lab.shape, bool)
@@ -177,12 +176,8 @@ def test_a_first_frame_background_of_lossy_colour_video_ignores_smaller_differen
         w = v.copy()
         c = v[patch].astype(np.float64)
         norm = np.linalg.norm(c, axis=1, keepdims=True)
-        d = np.array([1.0, -1.0, 0.0])
-        e = d[None, :] - (c @ d / np.maximum(norm[:, 0], 1) ** 2)[:, None] * c   # d without its part along c
-        e = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-9)
-        moved = c + 16 * e
-        ok = (norm[:, 0] > 40) & np.all((moved > 1) & (moved < 254), axis=1)
-        c = np.where(ok[:, None], moved, c)
+        ok = (norm[:, 0] > 40) & (c.max(axis=1) * (1 + 16 / np.maximum(norm[:, 0], 1)) < 254)
+        c = np.where(ok[:, None], c * (1 + 16 / np.maximum(norm, 1)), c)
         w[patch] = np.round(c).astype(np.uint8)
         sel = np.zeros(lab.shape, bool)
         sel[patch] = ok

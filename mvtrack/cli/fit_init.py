@@ -122,7 +122,7 @@ def _backgrounds(rig, videos: list[str], background: tuple[str, ...]):
         frames = _sample_frames(rig, videos)
         what = f"temporal median of {len(frames)} frames sampled across the video"
     log.info("background: %s", what)
-    return [background_from_frames([f[i] for f in frames], not background) for i in range(len(rig.cameras))]
+    return [background_from_frames([f[i] for f in frames]) for i in range(len(rig.cameras))]
 
 
 def _print_table(names, before, after, err: bool = False) -> None:
@@ -220,7 +220,7 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
     bgs = _backgrounds(rig, paths, background)
     und = [Undistorter(c) for c in rig.cameras]
     views = [u(v) for u, v in zip(und, views_raw)]
-    bgs = [Background(u(b.mean), None if b.sigma is None else u(b.sigma), b.from_recording) for u, b in zip(und, bgs)]
+    bgs = [Background(u(b.mean), None if b.sigma is None else u(b.sigma)) for u, b in zip(und, bgs)]
     cams = [u.camera for u in und]
     # without the tracker's tolerance of a background one pixel off (silhouette.INTER_FRAME_SHIFT_PX):
     # measured on lossy video it lowered fit-init's error on 5 of 8 recordings (sum 191.6 -> 149.7 mm)

@@ -71,7 +71,7 @@ def _load_backgrounds(sub, paths, background: tuple, stop=None):
         return _backgrounds(sub, paths, background)
     from ..foreground import backgrounds_from_video
 
-    out = backgrounds_from_video(sub, paths, stop=stop, from_recording=True)
+    out = backgrounds_from_video(sub, paths, stop=stop)
     if stop is None or not stop.is_set():
         log.info("background: temporal median of frames sampled across the video")
     return out
