@@ -36,7 +36,7 @@ BACKGROUND_DECODERS = min(2, os.cpu_count() or 1)
 
 
 @njit(cache=True, fastmath=True, nogil=True, inline="always")
-def _pixel_score(i0, i1, i2, mean, bb, bnorm, v, u, shadow_min, unshadow_max):
+def _pixel_score(i0, i1, i2, mean, bb, bnorm, v, u, shadow_min):
     """Distortion (grey levels) of the colour (i0, i1, i2) against the background at (v, u)."""
     b0 = mean[v, u, 0]
     b1 = mean[v, u, 1]
@@ -47,16 +47,14 @@ def _pixel_score(i0, i1, i2, mean, bb, bnorm, v, u, shadow_min, unshadow_max):
     d2 = i2 - alpha * b2
     cd = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
     db = (alpha - 1.0) * bnorm[v, u]
-    s = cd
-    if alpha > unshadow_max and db > s:
-        s = db
+    s = cd if cd > db else db
     if alpha < shadow_min and -db > s:
         s = -db
     return s
 
 
 @njit(cache=True, fastmath=True, nogil=True)
-def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, unshadow_max, shift, out):
+def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, shift, out):
     """Foreground score per pixel, > 1 is foreground (the colour model of
     :func:`mvtrack.silhouette.distortion_score` before its median; with ``shift`` > 0 the smallest
     score against the background at the pixel and its 4 neighbours ``shift`` away, clamped at the
@@ -67,7 +65,7 @@ def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, unshadow_max, shift, o
             i0 = np.float32(view[v, u, 0])
             i1 = np.float32(view[v, u, 1])
             i2 = np.float32(view[v, u, 2])
-            s = _pixel_score(i0, i1, i2, mean, bb, bnorm, v, u, shadow_min, unshadow_max)
+            s = _pixel_score(i0, i1, i2, mean, bb, bnorm, v, u, shadow_min)
             t = thr[v, u]
             if shift > 0 and s > t:
                 for k in range(4):
@@ -75,7 +73,7 @@ def _score_kernel(view, mean, bb, bnorm, thr, shadow_min, unshadow_max, shift, o
                     uu = u + (shift if k == 2 else (-shift if k == 3 else 0))
                     vv = min(max(vv, 0), H - 1)
                     uu = min(max(uu, 0), W - 1)
-                    s2 = _pixel_score(i0, i1, i2, mean, bb, bnorm, vv, uu, shadow_min, unshadow_max)
+                    s2 = _pixel_score(i0, i1, i2, mean, bb, bnorm, vv, uu, shadow_min)
                     if s2 < s:
                         s = s2
                     if s <= t:
@@ -154,8 +152,7 @@ class ForegroundModel:
             thr = np.full(self.shape, max(opt.threshold * s, opt.min_difference), np.float32)
         score = np.empty(self.shape, np.float32)
         _score_kernel(np.ascontiguousarray(view), mean, bb, bnorm, thr,
-                      np.float32(opt.shadow_min_brightness), np.float32(opt.unshadow_max_brightness),
-                      int(opt.shift_px), score)
+                      np.float32(opt.shadow_min_brightness), int(opt.shift_px), score)
         if opt.median_px >= 3:
             score = cv2.medianBlur(score, 3 if opt.median_px < 5 else 5)
         return suppress_halo(score, opt, view, mean).view(np.uint8)

@@ -42,11 +42,6 @@ class SilhouetteOptions:
         min_difference: ... and at least this many grey levels (compression noise).
         shadow_min_brightness: darkening down to this brightness ratio with
             unchanged chromaticity counts as shadow (1.0 disables shadows).
-        unshadow_max_brightness: brightening up to this ratio with unchanged
-            chromaticity counts as background too (1.0: off): where the
-            background model holds a shadow (a temporal median or a first
-            frame of a video whose subject stands in place casts one), the
-            floor the shadow has left is brighter than the model.
         median_px: median filter (3 or 5; smaller = off) of the per-pixel score.
         edge_fraction: near the boundary a pixel's score must reach this fraction
             of the strongest score within 2 px (0 = off), see :func:`raw_foreground`.
@@ -76,7 +71,6 @@ class SilhouetteOptions:
     threshold: float = 3.0
     min_difference: float = 12.0
     shadow_min_brightness: float = 0.55
-    unshadow_max_brightness: float = 1.0
     median_px: int = 3
     edge_fraction: float = 0.25
     halo_luma: bool = True
@@ -252,14 +246,12 @@ def global_gain(frame: np.ndarray, bg: np.ndarray, tolerance: float = Silhouette
     return g if np.all(g > 0) and float(np.abs(g - 1.0).max()) > tolerance else None
 
 
-def _colour_score(alpha: np.ndarray, cd: np.ndarray, mean: np.ndarray, shadow_min: float,
-                  unshadow_max: float = 1.0) -> np.ndarray:
+def _colour_score(alpha: np.ndarray, cd: np.ndarray, mean: np.ndarray, shadow_min: float) -> np.ndarray:
     """(H, W) float32 distortion in grey levels (before the threshold): the largest of the
-    chromaticity distortion ``cd``, above ``unshadow_max`` the brightening, and below
-    ``shadow_min`` the darkening."""
+    chromaticity distortion ``cd``, the brightening, and below ``shadow_min`` the darkening."""
     bnorm = np.linalg.norm(np.asarray(mean, np.float32), axis=2)
     dbright = (alpha - 1.0) * bnorm  # grey levels along the background colour
-    score = np.maximum(cd, np.where(alpha > unshadow_max, dbright, 0.0))
+    score = np.maximum(cd, dbright)
     dark = np.where(alpha < shadow_min, -dbright, 0.0)
     return np.maximum(score, dark).astype(np.float32)
 
@@ -300,7 +292,7 @@ def _score_and_mean(frame: np.ndarray, background: Background, options: Silhouet
         # the frame's noise and the (median) background's
         sigma = np.maximum(background.sigma, MIN_NOISE)
     thr = np.maximum(options.threshold * sigma, options.min_difference).astype(np.float32)
-    score = _colour_score(alpha, cd, mean, options.shadow_min_brightness, options.unshadow_max_brightness)
+    score = _colour_score(alpha, cd, mean, options.shadow_min_brightness)
     d = int(options.shift_px)
     if d > 0:
         H, W = score.shape
@@ -308,8 +300,7 @@ def _score_and_mean(frame: np.ndarray, background: Background, options: Silhouet
         for dy, dx in ((0, -d), (0, d), (-d, 0), (d, 0)):
             shifted = pad[d + dy:d + dy + H, d + dx:d + dx + W]
             a_s, cd_s = colour_distortion(frame, shifted)
-            score = np.minimum(score, _colour_score(a_s, cd_s, shifted, options.shadow_min_brightness,
-                                                    options.unshadow_max_brightness))
+            score = np.minimum(score, _colour_score(a_s, cd_s, shifted, options.shadow_min_brightness))
     score = (score / thr).astype(np.float32)
     if options.median_px >= 3:
         score = cv2.medianBlur(score, 3 if options.median_px < 5 else 5)
