@@ -236,6 +236,12 @@ FIRST_FRAME_LOSSY_MIN_DIFF = 20.0
 #: outside the holes (H.264 punch 13.9 -> 9.8 %); the cause was not found (docs/robustness.md,
 #: Session 14).
 FIRST_FRAME_HALO_LUMA = False
+#: ... and where the first frame, outside the hole, shows a shadow over the temporal median (darker by more
+#: than the masks' threshold, down to the shadow brightness, with the median's chromaticity: the shadow
+#: of a limb that moves on), the background there is the median's: a frame holds its subject's shadow,
+#: and once the limb moves on the lit floor would be foreground. Where the subject's shadow stays
+#: (the feet's), the median holds it too.
+FIRST_FRAME_LIT = True
 #: Partial holes, in the views that keep their background model: the model pixels it calls background at
 #: the first frame, opened by a disc of this radius (px at 240 rows) -- an initial pose a few centimetres
 #: off leaves thin strips along the outline, which the opening removes, while a median that holds a part
@@ -468,9 +474,15 @@ class KeyFrames:
             opts = fg.options
             if opts.edge_fraction > 0:
                 opts = replace(opts, min_difference=_first_frame_min_difference(opts), halo_luma=FIRST_FRAME_HALO_LUMA)
-            anchors.foreground[vi] = ForegroundModel(Background(np.ascontiguousarray(und[vi], np.float32)),
-                                                     opts)
-            holes.append(cv2.dilate(model.astype(np.uint8), _disc(FIRST_FRAME_HOLE_PX * scale)).astype(bool))
+            hole = cv2.dilate(model.astype(np.uint8), _disc(FIRST_FRAME_HOLE_PX * scale)).astype(bool)
+            first = np.ascontiguousarray(und[vi], np.float32)
+            if FIRST_FRAME_LIT:
+                first, lit = lit_first_frame(first, fg, hole)
+                if lit:
+                    log.info("track: %s: %d pixels of the first frame look like a shadow over the temporal "
+                             "median; the median's colour is their background", tr.cameras[vi].name, lit)
+            anchors.foreground[vi] = ForegroundModel(Background(first), opts)
+            holes.append(hole)
             log.info("track: %s: the background model holds the subject (%.0f%% of the model at the first frame "
                      "is foreground): its background is the first frame outside the subject", tr.cameras[vi].name,
                      100.0 * np.count_nonzero(model & d.mask) / n_model)
@@ -865,6 +877,36 @@ def refit_level_offset(cameras) -> int:
         rows //= 2
         k += 1
     return k
+
+
+def lit_first_frame(first: np.ndarray, fg, hole: np.ndarray) -> tuple[np.ndarray, int]:
+    """The first frame as a background, with the shadows it holds over the temporal median lifted.
+
+    Args:
+        first: (H, W, 3) float32 the run's first frame (undistorted).
+        fg: the view's :class:`~mvtrack.foreground.ForegroundModel` of the temporal median (its
+            ``mean``, thresholds and options).
+        hole: (H, W) bool the subject's place at the first frame (left as it is).
+
+    Returns:
+        ``(background, n)``: (H, W, 3) float32, the median's colour where the first frame is darker
+        by more than the masks' threshold, no darker than ``shadow_min_brightness`` of it and of its
+        chromaticity (:data:`FIRST_FRAME_LIT`); ``n`` such pixels.
+    """
+    from .silhouette import colour_distortion
+
+    opts = fg.options
+    med = np.asarray(fg.mean, np.float32)
+    alpha, cd = colour_distortion(first, med)
+    thr = fg.thr if fg.thr is not None else np.float32(opts.min_difference)
+    darker = (1.0 - alpha) * np.linalg.norm(med, axis=2)
+    lit = (alpha >= opts.shadow_min_brightness) & (darker > thr) & (cd < thr) & ~hole
+    n = int(np.count_nonzero(lit))
+    if n == 0:
+        return first, 0
+    out = first.copy()
+    out[lit] = med[lit]
+    return out, n
 
 
 def _disc(radius: float) -> np.ndarray:
