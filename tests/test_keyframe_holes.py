@@ -184,3 +184,40 @@ def test_a_first_frame_background_of_lossy_colour_video_ignores_smaller_differen
         fracs.append(f.raw(w).astype(bool)[sel].mean())
     frac = float(np.mean(fracs))
     assert (frac < 0.05) if lossy else (frac > 0.5), frac
+
+
+def test_a_first_frame_background_lifts_the_shadows_it_holds_over_the_median(rng):
+    """lit_first_frame: where the first frame is a shadow over the temporal median (darker, down to the
+    shadow brightness, with the median's chromaticity) the background is the median's; a darker
+    object of another colour, a darkening past the shadow bound or below the threshold, and the
+    subject's hole keep the first frame."""
+    from mvtrack.foreground import ForegroundModel
+    from mvtrack.keyframes import lit_first_frame
+    from mvtrack.silhouette import SilhouetteOptions
+
+    H, W = 60, 80
+    uu, vv = np.meshgrid(np.arange(W), np.arange(H))
+    med = np.stack([100 + 30 * np.sin(uu / 5.0), 120 + 20 * np.cos(vv / 4.0), 90 + 0 * uu], 2).astype(np.float32)
+    fg = ForegroundModel(Background(med, np.full((H, W), 2.0, np.float32)), SilhouetteOptions())
+    first = med.copy()
+    boxes = {"shadow": (slice(5, 15), slice(5, 25)), "other": (slice(20, 30), slice(5, 25)),
+             "black": (slice(35, 45), slice(5, 25)), "faint": (slice(50, 58), slice(5, 25)),
+             "hole": (slice(5, 25), slice(50, 70))}
+    first[boxes["shadow"]] *= 0.65
+    first[boxes["other"]] = (20, 140, 40)
+    first[boxes["black"]] *= 0.4                     # darker than a shadow (0.55)
+    first[boxes["faint"]] *= 0.97                    # 3 %: below the threshold (12 levels)
+    first[boxes["hole"]] *= 0.65
+    hole = np.zeros((H, W), bool)
+    hole[boxes["hole"]] = True
+    out, n = lit_first_frame(first, fg, hole)
+    np.testing.assert_array_equal(out[boxes["shadow"]], med[boxes["shadow"]])
+    for k in ("other", "black", "faint", "hole"):
+        np.testing.assert_array_equal(out[boxes[k]], first[boxes[k]])
+    assert n == 10 * 20
+    rest = np.ones((H, W), bool)
+    for b in boxes.values():
+        rest[b] = False
+    np.testing.assert_array_equal(out[rest], first[rest])
+    same, n0 = lit_first_frame(med.copy(), fg, hole)
+    assert n0 == 0 and np.array_equal(same, med)
