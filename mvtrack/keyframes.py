@@ -242,6 +242,12 @@ FIRST_FRAME_HALO_LUMA = False
 #: and once the limb moves on the lit floor would be foreground. Where the subject's shadow stays
 #: (the feet's), the median holds it too.
 FIRST_FRAME_LIT = True
+#: ... and only pixels of a patch that a square of this half-width (px at 240 rows) fits in: a cast
+#: shadow is a solid patch, a lossy codec's difference between one frame and the median scattered pixels
+#: and one- or two-pixel lines (the harness's MJPG, mp4v and H.264 recordings without shadows: 170-1600
+#: such pixels a view, 0-9 left by the opening; the FFV1 punch and kick with simulated shadows kept
+#: 58-99 % of theirs, the mp4v punch 27-380 pixels a view: docs/robustness.md, Session 20).
+FIRST_FRAME_LIT_OPEN_PX = 1
 #: Partial holes, in the views that keep their background model: the model pixels it calls background at
 #: the first frame, opened by a disc of this radius (px at 240 rows) -- an initial pose a few centimetres
 #: off leaves thin strips along the outline, which the opening removes, while a median that holds a part
@@ -891,7 +897,8 @@ def lit_first_frame(first: np.ndarray, fg, hole: np.ndarray) -> tuple[np.ndarray
     Returns:
         ``(background, n)``: (H, W, 3) float32, the median's colour where the first frame is darker
         by more than the masks' threshold, no darker than ``shadow_min_brightness`` of it and of its
-        chromaticity (:data:`FIRST_FRAME_LIT`); ``n`` such pixels.
+        chromaticity, in patches a square of half-width :data:`FIRST_FRAME_LIT_OPEN_PX` fits in
+        (:data:`FIRST_FRAME_LIT`); ``n`` such pixels.
     """
     from .silhouette import colour_distortion
 
@@ -901,6 +908,12 @@ def lit_first_frame(first: np.ndarray, fg, hole: np.ndarray) -> tuple[np.ndarray
     thr = fg.thr if fg.thr is not None else np.float32(opts.min_difference)
     darker = (1.0 - alpha) * np.linalg.norm(med, axis=2)
     lit = (alpha >= opts.shadow_min_brightness) & (darker > thr) & (cd < thr) & ~hole
+    if FIRST_FRAME_LIT_OPEN_PX > 0:
+        import cv2
+
+        r = max(1, int(round(FIRST_FRAME_LIT_OPEN_PX * first.shape[0] / 240)))
+        square = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+        lit = cv2.morphologyEx(lit.astype(np.uint8), cv2.MORPH_OPEN, square).astype(bool)
     n = int(np.count_nonzero(lit))
     if n == 0:
         return first, 0

@@ -190,7 +190,8 @@ def test_a_first_frame_background_lifts_the_shadows_it_holds_over_the_median(rng
     """lit_first_frame: where the first frame is a shadow over the temporal median (darker, down to the
     shadow brightness, with the median's chromaticity) the background is the median's; a darker
     object of another colour, a darkening past the shadow bound or below the threshold, and the
-    subject's hole keep the first frame."""
+    subject's hole keep the first frame, and so do scattered pixels and thin lines of such a darkening
+    (a lossy codec's, FIRST_FRAME_LIT_OPEN_PX)."""
     from mvtrack.foreground import ForegroundModel
     from mvtrack.keyframes import lit_first_frame
     from mvtrack.silhouette import SilhouetteOptions
@@ -208,16 +209,22 @@ def test_a_first_frame_background_lifts_the_shadows_it_holds_over_the_median(rng
     first[boxes["black"]] *= 0.4                     # darker than a shadow (0.55)
     first[boxes["faint"]] *= 0.97                    # 3 %: below the threshold (12 levels)
     first[boxes["hole"]] *= 0.65
+    speckle = np.zeros((H, W), bool)                 # lone pixels and a two-pixel line, as a codec leaves
+    speckle[rng.integers(0, 18, 12) * 2 + 20, rng.integers(0, 6, 12) * 3 + 30] = True
+    speckle[2:4, 30:75] = True
+    first[speckle] *= 0.65
     hole = np.zeros((H, W), bool)
     hole[boxes["hole"]] = True
     out, n = lit_first_frame(first, fg, hole)
     np.testing.assert_array_equal(out[boxes["shadow"]], med[boxes["shadow"]])
     for k in ("other", "black", "faint", "hole"):
         np.testing.assert_array_equal(out[boxes[k]], first[boxes[k]])
+    np.testing.assert_array_equal(out[speckle], first[speckle])
     assert n == 10 * 20
     rest = np.ones((H, W), bool)
     for b in boxes.values():
         rest[b] = False
+    rest[speckle] = False
     np.testing.assert_array_equal(out[rest], first[rest])
     same, n0 = lit_first_frame(med.copy(), fg, hole)
     assert n0 == 0 and np.array_equal(same, med)
