@@ -240,8 +240,12 @@ FIRST_FRAME_HALO_LUMA = False
 #: than the masks' threshold, down to the shadow brightness, with the median's chromaticity: the shadow
 #: of a limb that moves on), the background there is the median's: a frame holds its subject's shadow,
 #: and once the limb moves on the lit floor would be foreground. Where the subject's shadow stays
-#: (the feet's), the median holds it too.
-FIRST_FRAME_LIT = True
+#: (the feet's), the median holds it too. Off: on the harness's recordings with simulated cast shadows
+#: (``mvtrack simulate --shadow 0.43``) it took the first-frame masks' IoU from 0.53 to 0.84 (punch) and
+#: 0.54 to 0.76 (kick), but the 42 no-clip runs tracked 16.16 -> 16.90 mm (18 better, 14 worse, frames
+#: not ok 2240 -> 1948, one run lost for 67 frames); without shadows nothing changes (docs/robustness.md,
+#: Session 20).
+FIRST_FRAME_LIT = False
 #: ... and only pixels of a patch that a square of this half-width (px at 240 rows) fits in: a cast
 #: shadow is a solid patch, a lossy codec's difference between one frame and the median scattered pixels
 #: and one- or two-pixel lines (the harness's MJPG, mp4v and H.264 recordings without shadows: 170-1600
