@@ -36,8 +36,9 @@ pinhole view which is then distorted with ``cv2.remap`` (each distorted pixel
 looks up its undistorted location), so the video is what a real lens gives.
 Motion blur averages sub-frame renders over the shutter time; sensor noise is
 Gaussian. ``Appearance.shadow`` casts the subject's shadow on the floor along the room's
-light (:mod:`mvtrack.shadows`; the numpy renderer only); the background clip stays empty. Everything random is drawn from generators spawned from one seed
-(motion, appearance, noise, calibration): the same seed gives the same files.
+light (:mod:`mvtrack.shadows`; the numpy renderer only); the background clip stays empty.
+Everything random is drawn from generators spawned from one seed (motion, appearance, noise,
+calibration): the same seed gives the same files.
 """
 
 from __future__ import annotations
