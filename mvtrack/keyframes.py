@@ -252,6 +252,11 @@ FIRST_FRAME_LIT = False
 #: such pixels a view, 0-9 left by the opening; the FFV1 punch and kick with simulated shadows kept
 #: 58-99 % of theirs, the mp4v punch 27-380 pixels a view: docs/robustness.md, Session 20).
 FIRST_FRAME_LIT_OPEN_PX = 1
+#: With :data:`FIRST_FRAME_LIT` off, such shadow pixels (after the opening) on at least this fraction of
+#: the subject's pixels in a view are a warning that names the view and suggests a clip of the empty
+#: scene (the lossy harness recordings without shadows leave 0-9 pixels a view; the shadowed ones
+#: 30-650, Session 20).
+FIRST_FRAME_SHADOW_WARN_FRAC = 0.02
 #: Partial holes, in the views that keep their background model: the model pixels it calls background at
 #: the first frame, opened by a disc of this radius (px at 240 rows) -- an initial pose a few centimetres
 #: off leaves thin strips along the outline, which the opening removes, while a median that holds a part
@@ -486,11 +491,16 @@ class KeyFrames:
                 opts = replace(opts, min_difference=_first_frame_min_difference(opts), halo_luma=FIRST_FRAME_HALO_LUMA)
             hole = cv2.dilate(model.astype(np.uint8), _disc(FIRST_FRAME_HOLE_PX * scale)).astype(bool)
             first = np.ascontiguousarray(und[vi], np.float32)
-            if FIRST_FRAME_LIT:
-                first, lit = lit_first_frame(first, fg, hole)
-                if lit:
-                    log.info("track: %s: %d pixels of the first frame look like a shadow over the temporal "
-                             "median; the median's colour is their background", tr.cameras[vi].name, lit)
+            lifted, lit = lit_first_frame(first, fg, hole)
+            if FIRST_FRAME_LIT and lit:
+                first = lifted
+                log.info("track: %s: %d pixels of the first frame look like a shadow over the temporal "
+                         "median; the median's colour is their background", tr.cameras[vi].name, lit)
+            elif lit >= FIRST_FRAME_SHADOW_WARN_FRAC * n_model:
+                log.warning("track: %s: the first frame, taken as the background, holds what looks like the "
+                            "subject's shadow (%d pixels darker than the temporal median with its colour, the "
+                            "subject %d): where the subject moves on, the lit floor reads as foreground; a clip "
+                            "of the empty scene (--background) avoids it", tr.cameras[vi].name, lit, n_model)
             anchors.foreground[vi] = ForegroundModel(Background(first), opts)
             holes.append(hole)
             log.info("track: %s: the background model holds the subject (%.0f%% of the model at the first frame "

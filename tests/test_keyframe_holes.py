@@ -228,3 +228,32 @@ def test_a_first_frame_background_lifts_the_shadows_it_holds_over_the_median(rng
     np.testing.assert_array_equal(out[rest], first[rest])
     same, n0 = lit_first_frame(med.copy(), fg, hole)
     assert n0 == 0 and np.array_equal(same, med)
+
+
+def test_a_first_frame_background_holding_a_shadow_is_a_warning(body, rng, caplog):
+    """A view whose first frame becomes its background and holds a shadow over the temporal median
+    (a patch darkened to 0.65 with the same colour, outside the subject) is named in a warning that
+    points to a background clip; the tracker's background is the first frame as recorded
+    (FIRST_FRAME_LIT off); the same scene without the patch warns of nothing."""
+    import logging
+
+    from mvtrack import keyframes
+
+    assert not keyframes.FIRST_FRAME_LIT
+    for shadowed in (False, True):
+        tr, kf, T, pose, views, room, renders = _scene(body, rng, subject_in_background=True)
+        first = [v.copy() for v in views]
+        if shadowed:
+            first[1][200:230, 20:80] = (first[1][200:230, 20:80] * 0.65).astype(np.uint8)
+        assert not np.any(renders[1][0][200:230, 20:80] > 0)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="mvtrack.keyframes"):
+            kf.find_holes(first, T)
+        warned = [r.getMessage() for r in caplog.records if "shadow" in r.getMessage()]
+        if not shadowed:
+            assert warned == []
+            continue
+        assert len(warned) == 1 and warned[0].startswith(f"track: {tr.cameras[1].name}: the first frame"), warned
+        assert "--background" in warned[0]
+        np.testing.assert_array_equal(tr.anchors.foreground[1].mean[200:230, 20:80],
+                                      first[1][200:230, 20:80].astype(np.float32))
