@@ -454,8 +454,6 @@ class KeyFrames:
                 frame whether the run is fresh or resumed).
             T0: (P, 4, 4) ``T_world_part`` of the initial pose given for that frame.
         """
-        import cv2
-
         from .foreground import ForegroundModel
         from .silhouette import Background
 
@@ -489,7 +487,7 @@ class KeyFrames:
             opts = fg.options
             if opts.edge_fraction > 0:
                 opts = replace(opts, min_difference=_first_frame_min_difference(opts), halo_luma=FIRST_FRAME_HALO_LUMA)
-            hole = cv2.dilate(model.astype(np.uint8), _disc(FIRST_FRAME_HOLE_PX * scale)).astype(bool)
+            hole = first_frame_hole(model)
             first = np.ascontiguousarray(und[vi], np.float32)
             lifted, lit = lit_first_frame(first, fg, hole)
             if FIRST_FRAME_LIT and lit:
@@ -897,6 +895,14 @@ def refit_level_offset(cameras) -> int:
         rows //= 2
         k += 1
     return k
+
+
+def first_frame_hole(model: np.ndarray) -> np.ndarray:
+    """(H, W) bool the subject's place in a first-frame background: the (H, W) bool ``model`` pixels
+    grown by :data:`FIRST_FRAME_HOLE_PX` (px at 240 rows)."""
+    import cv2
+
+    return cv2.dilate(model.astype(np.uint8), _disc(FIRST_FRAME_HOLE_PX * model.shape[0] / 240)).astype(bool)
 
 
 def lit_first_frame(first: np.ndarray, fg, hole: np.ndarray) -> tuple[np.ndarray, int]:

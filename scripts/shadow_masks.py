@@ -49,9 +49,7 @@ def main() -> int:
         lifted_px, picture = [], None
         for vi in range(len(rec.rig.cameras)):
             fg = ForegroundModel(median[vi], opts)
-            scale = truth[0][vi].shape[0] / 240
-            hole = cv2.dilate(truth[0][vi].astype(np.uint8),
-                              keyframes._disc(keyframes.FIRST_FRAME_HOLE_PX * scale)).astype(bool)
+            hole = keyframes.first_frame_hole(truth[0][vi])
             first = np.ascontiguousarray(rec.frames[0][vi], np.float32)
             lifted, n = keyframes.lit_first_frame(first, fg, hole)
             lifted_px.append(n)
