@@ -15,6 +15,7 @@ key frames (:mod:`mvtrack.keyframes`). Pure computation on arrays.
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 from typing import Sequence
 
 import cv2
@@ -30,6 +31,24 @@ BACKGROUND_SAMPLES = 15
 #: start-up of ``mvtrack track`` waits for the background while the other core is mostly idle.
 BACKGROUND_DECODERS = min(2, os.cpu_count() or 1)
 
+#: The shadow bound measured per view (:func:`measured_shadow_bound`; ``mvtrack track`` at the run's
+#: first frame and its given pose, :meth:`mvtrack.keyframes.KeyFrames.find_holes`; ``mvtrack fit-init``
+#: at its fitted pose): a lamp's hard shadow is darker than
+#: :attr:`mvtrack.silhouette.SilhouetteOptions.shadow_min_brightness` (0.55) of the floor, so it reads as
+#: foreground with any background, the clip's too. Away from the subject (the model grown by
+#: :data:`SHADOW_BOUND_MODEL_PX`, px at 240 rows), the foreground pixels that a bound of
+#: :data:`SHADOW_BOUND_FLOOR` would call shadow are the subject's cast shadow; when they are at least
+#: :data:`SHADOW_BOUND_MIN_FRAC` of the subject's pixels, the view's bound becomes their
+#: :data:`SHADOW_BOUND_QUANTILE` quantile of brightness ratio less :data:`SHADOW_BOUND_MARGIN` (never above
+#: the default, never below the floor). Without such a shadow nothing changes (a lower bound for every
+#: view costs dark parts of the subject: 0.35 measured 13.60 -> 19.16 mm on the 78 harness runs without
+#: shadows, docs/robustness.md, Session 20).
+SHADOW_BOUND_ADAPT = True
+SHADOW_BOUND_MODEL_PX = 6
+SHADOW_BOUND_FLOOR = 0.25
+SHADOW_BOUND_MIN_FRAC = 0.02
+SHADOW_BOUND_QUANTILE = 0.02
+SHADOW_BOUND_MARGIN = 0.05
 
 # ---------------------------------------------------------------------------
 # foreground silhouettes, fast
@@ -132,6 +151,16 @@ class ForegroundModel:
         else:
             self.thr = None
         self.shape = B.shape[:2]
+
+    def with_options(self, options: SilhouetteOptions) -> "ForegroundModel":
+        """The same background model deciding with other ``options`` (its arrays shared, the threshold
+        recomputed)."""
+        out = object.__new__(ForegroundModel)
+        out.__dict__.update(self.__dict__)
+        out.options = options
+        if self.sigma is not None:
+            out.thr = np.maximum(options.threshold * self.sigma, options.min_difference).astype(np.float32)
+        return out
 
     def raw(self, view: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 BGR -> (H, W) uint8 0/1 decision before morphology (that of
@@ -296,3 +325,48 @@ def backgrounds_from_video(rig, paths, n_samples: int | None = None, max_scan: i
     if not frames:
         raise VideoError(f"{paths[0]}: no frame to build the background from")
     return [background_from_frames([f[c] for f in frames]) for c in range(len(rig.cameras))]
+
+
+def measured_shadow_bound(first: np.ndarray, fg, model: np.ndarray) -> tuple[float, int]:
+    """The view's shadow bound from its cast shadow at the first frame (:data:`SHADOW_BOUND_ADAPT`).
+
+    Args:
+        first: (H, W, 3) float32 or uint8 the run's first frame (undistorted).
+        fg: the view's :class:`~mvtrack.foreground.ForegroundModel`.
+        model: (H, W) bool the model's pixels at the first frame's given pose.
+
+    Returns:
+        ``(bound, n)``: the brightness ratio down to which a darkening with the background's
+        chromaticity is shadow (``fg.options.shadow_min_brightness`` when the view shows no cast shadow
+        darker than it), and ``n`` the shadow pixels it was measured on (0 when none).
+    """
+    from .silhouette import colour_distortion
+
+    bound = float(fg.options.shadow_min_brightness)
+    n_model = int(np.count_nonzero(model))
+    if n_model == 0 or bound <= SHADOW_BOUND_FLOOR:
+        return bound, 0
+    view = np.ascontiguousarray(np.clip(np.rint(first), 0, 255).astype(np.uint8)) \
+        if first.dtype != np.uint8 else np.ascontiguousarray(first)
+    low = fg.with_options(replace(fg.options, shadow_min_brightness=SHADOW_BOUND_FLOOR))
+    away = ~cv2.dilate(model.astype(np.uint8), _disc(SHADOW_BOUND_MODEL_PX * model.shape[0] / 240)).astype(bool)
+    shadow = (fg.raw(view) > 0) & (low.raw(view) == 0) & away
+    n = int(np.count_nonzero(shadow))
+    if n < SHADOW_BOUND_MIN_FRAC * n_model:
+        return bound, 0
+    alpha, _ = colour_distortion(first, fg.mean)
+    q = float(np.quantile(alpha[shadow], SHADOW_BOUND_QUANTILE))
+    return max(SHADOW_BOUND_FLOOR, min(bound, q - SHADOW_BOUND_MARGIN)), n
+
+
+def shadow_bounds(views: Sequence[np.ndarray], backgrounds: Sequence[Background], labels: Sequence[np.ndarray],
+                  options: SilhouetteOptions = SilhouetteOptions()) -> list[tuple[float, int]]:
+    """:func:`measured_shadow_bound` of every view: (H, W, 3) uint8 ``views``, their ``backgrounds`` and
+    (H, W) region images ``labels`` of the model (0 off the body), masks decided with ``options``."""
+    return [measured_shadow_bound(v, ForegroundModel(b, options), lab > 0)
+            for v, b, lab in zip(views, backgrounds, labels)]
+
+
+def _disc(radius: float) -> np.ndarray:
+    r = max(1, int(round(radius)))
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))

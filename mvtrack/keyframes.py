@@ -34,6 +34,7 @@ from dataclasses import replace
 import numpy as np
 
 from .anchors import CachedRenderer
+from .foreground import SHADOW_BOUND_ADAPT
 from .kinematics import Pose, pose_from_world
 from .resume import RECENT_RECORDS, as_written
 
@@ -462,8 +463,19 @@ class KeyFrames:
             return
         und = [u(v) for v, u in zip(views0, tr.undistort)]
         und = [v if v.ndim == 3 else np.repeat(v[:, :, None], 3, axis=2) for v in und]
-        data0 = anchors.prepare(und)
         renders = tr.renderer.render_all(np.asarray(T0, float))
+        if SHADOW_BOUND_ADAPT:
+            from .foreground import measured_shadow_bound
+
+            for vi, (labels, _) in enumerate(renders):
+                fg = anchors.foreground[vi]
+                bound, n = measured_shadow_bound(und[vi], fg, labels > 0)
+                if bound < fg.options.shadow_min_brightness:
+                    anchors.foreground[vi] = fg.with_options(replace(fg.options, shadow_min_brightness=bound))
+                    log.info("track: %s: the subject's shadow is darker than the shadow bound (%d pixels away "
+                             "from the subject at the first frame): the bound is %.2f of the background's "
+                             "brightness, not %.2f", tr.cameras[vi].name, n, bound, fg.options.shadow_min_brightness)
+        data0 = anchors.prepare(und)
         holes = []
         for vi, ((labels, _), d) in enumerate(zip(renders, data0)):
             model = labels > 0

@@ -30,7 +30,7 @@ from mvtrack.kinematics import Pose, apply_increment, forward_kinematics, point_
 from mvtrack.partcolours import classify_colours, colour_classes, part_colours
 from mvtrack.render import Renderer
 from mvtrack.rotations import exp_so3
-from mvtrack.silhouette import Background, foreground_mask
+from mvtrack.silhouette import Background, SilhouetteOptions, foreground_mask
 
 #: Sensor noise of the test frames (grey levels).
 NOISE = 4.0
@@ -491,6 +491,8 @@ def test_cli_json_fit_body_and_at_heading(recording, body, tmp_path):
     assert r.exit_code == 0, r.output
     report = json.loads(r.output)
     assert set(report["views"]) == {"cam1", "cam2", "cam3", "cam4"}
+    # no cast shadow in this scene: every view keeps the default shadow bound
+    assert {v["shadow_bound"] for v in report["views"].values()} == {SilhouetteOptions().shadow_min_brightness}
     assert report["body_factors"]["scale"] == pytest.approx(1.0, abs=0.03)
     fitted = load_body(tmp_path / "fitted.yaml")
     assert fitted.names == body.names
@@ -684,3 +686,45 @@ def test_the_views_see_the_surface_most_consistently_at_the_true_pose(body, cams
     assert all(n > 1000 for _, n in at.values())           # pairs of views that see the same surface point
     wrong = min(v for a, (v, _) in at.items() if a != 0.0)
     assert 0.0 < at[0.0][0] < wrong - 0.01 and wrong <= 1.0, at
+
+
+def test_cli_fit_init_measures_a_hard_shadow(body, tmp_path):
+    """A cast shadow at 0.40 of the floor's brightness beside the feet in every view (darker than the
+    masks' shadow bound, so foreground against the clip): fit-init measures each view's bound at its fitted
+    pose (the shadow's brightness less SHADOW_BOUND_MARGIN), fits again with it and reports it."""
+    from mvtrack.foreground import SHADOW_BOUND_MARGIN
+    from mvtrack.posefile import read_single_pose
+    from mvtrack.rig import Layout, Rig, write_rig
+    from mvtrack.video import VideoSink
+
+    cams = ring_cameras()
+    rig = Rig(fps=30.0, layout=Layout("quad", tuple(c.name for c in cams)), cameras=tuple(cams))
+    write_rig(rig, tmp_path / "rig.yaml")
+    rng = np.random.default_rng(12)
+    truth = walking_pose(body, rng)
+    views, _ = render_views(body, cams, truth, np.random.default_rng(100))
+    rend = Renderer(body, cams, backend="numba")
+    T = forward_kinematics(body, truth)
+    ratio = 0.40
+    for i, v in enumerate(views):
+        ys, xs = np.nonzero(rend.render(T, i)[0])
+        y0, x0 = min(ys.max() - 10, v.shape[0] - 20), min(xs.max() + 8, v.shape[1] - 45)
+        v[y0:y0 + 16, x0:x0 + 40] = np.rint(v[y0:y0 + 16, x0:x0 + 40] * ratio).astype(np.uint8)
+    with VideoSink(rig, str(tmp_path / "video.avi")) as sink:
+        sink.write(views)
+    with VideoSink(rig, str(tmp_path / "background.avi")) as sink:
+        for k in range(3):
+            sink.write(render_views(body, cams, truth, np.random.default_rng(200 + k))[1])
+    (tmp_path / "guess.yaml").write_text(f"at: [{truth.t_root[0]:.2f}, {truth.t_root[1]:.2f}]\nheading: 30\n"
+                                         "preset: walking\n")
+    out = tmp_path / "init.jsonl"
+    r = run_cli(["fit-init", tmp_path / "rig.yaml", tmp_path / "video.avi", "--body", "configs/body_default.yaml",
+                 "--guess", tmp_path / "guess.yaml", "--background", tmp_path / "background.avi", "--json",
+                 "-o", out])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.output)
+    bounds = [rep["views"][c.name]["shadow_bound"] for c in cams]
+    np.testing.assert_allclose(bounds, ratio - SHADOW_BOUND_MARGIN, atol=0.03)
+
+    err = mean_joint_error(body, read_single_pose(out).T_array(body), T)
+    assert err < MAX_MEAN_JOINT_ERROR, err

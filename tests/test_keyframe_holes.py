@@ -257,3 +257,75 @@ def test_a_first_frame_background_holding_a_shadow_is_a_warning(body, rng, caplo
         assert "--background" in warned[0]
         np.testing.assert_array_equal(tr.anchors.foreground[1].mean[200:230, 20:80],
                                       first[1][200:230, 20:80].astype(np.float32))
+
+
+@pytest.mark.parametrize("ratio", [0.40, 0.65])
+def test_a_hard_shadow_at_the_first_frame_lowers_that_views_shadow_bound(body, rng, ratio, caplog):
+    """A patch of the first frame outside the subject darkened to ``ratio`` with the background's colour
+    (a lamp's cast shadow): at 0.40, past the default bound of 0.55, it reads as foreground; the view's
+    bound becomes the patch's brightness less SHADOW_BOUND_MARGIN, and the patch is then background while
+    the subject stays foreground. At 0.65 the default already calls it shadow: nothing changes."""
+    import logging
+
+    from mvtrack import foreground
+
+    tr, kf, T, pose, views, room, renders = _scene(body, rng, subject_in_background=False)
+    first = [v.copy() for v in views]
+    patch = (slice(200, 230), slice(20, 80))
+    assert not np.any(renders[1][0][patch] > 0)
+    first[1][patch] = np.rint(first[1][patch] * ratio).astype(np.uint8)
+    default = tr.anchors.foreground[1].options.shadow_min_brightness
+    before = tr.anchors.prepare(first)[1].mask
+    assert (np.mean(before[patch]) > 0.9) == (ratio < default)
+    with caplog.at_level(logging.INFO, logger="mvtrack.keyframes"):
+        kf.find_holes(first, T)
+    bounds = [fg.options.shadow_min_brightness for fg in tr.anchors.foreground]
+    said = [r.getMessage() for r in caplog.records if "shadow bound" in r.getMessage()]
+    if ratio > default:
+        assert bounds == [default] * len(bounds) and said == []
+        return
+    assert bounds[0] == bounds[2] == bounds[3] == default
+    assert abs(bounds[1] - (ratio - foreground.SHADOW_BOUND_MARGIN)) < 0.02, bounds
+    assert len(said) == 1 and said[0].startswith(f"track: {tr.cameras[1].name}: the subject's shadow"), said
+    after = tr.anchors.prepare(first)[1]
+    model = renders[1][0] > 0
+    assert np.mean(after.mask[patch]) < 0.05
+    assert np.count_nonzero(after.mask & model) >= 0.95 * np.count_nonzero(model)
+
+
+def test_the_measured_shadow_bound_of_a_synthetic_view(rng):
+    """measured_shadow_bound on a flat grey floor: a subject blob (another colour) and a shadow patch
+    darkened to 0.45 beside it give 0.40; the patch inside the grown model, or smaller than
+    SHADOW_BOUND_MIN_FRAC of the subject, or a background without one, leave the default."""
+    from dataclasses import replace
+
+    from mvtrack import foreground as FG
+    from mvtrack.foreground import ForegroundModel
+
+    H, W = 120, 160
+    floor = np.full((H, W, 3), (150.0, 140.0, 130.0), np.float32)
+    fg = ForegroundModel(Background(floor, np.full((H, W), 2.0, np.float32)))
+    default = fg.options.shadow_min_brightness
+
+    def frame(shadow_box, ratio=0.45):
+        f = floor + rng.normal(0.0, 2.0, floor.shape).astype(np.float32)
+        f[30:90, 60:80] = (40.0, 90.0, 200.0)           # the subject
+        if shadow_box is not None:
+            f[shadow_box] *= ratio
+        return np.clip(np.rint(f), 0, 255).astype(np.uint8)
+
+    model = np.zeros((H, W), bool)
+    model[30:90, 60:80] = True
+    b, n = FG.measured_shadow_bound(frame((slice(90, 110), slice(80, 130))), fg, model)
+    assert abs(b - (0.45 - FG.SHADOW_BOUND_MARGIN)) < 0.02 and n > 500, (b, n)
+    assert FG.measured_shadow_bound(frame(None), fg, model) == (default, 0)
+    # within the model grown by SHADOW_BOUND_MODEL_PX: the subject's own (dark) pixels, not a shadow
+    assert FG.measured_shadow_bound(frame((slice(40, 80), slice(62, 78))), fg, model) == (default, 0)
+    # 2x2 px: under SHADOW_BOUND_MIN_FRAC of the 1200 subject pixels
+    assert FG.measured_shadow_bound(frame((slice(100, 102), slice(20, 22))), fg, model) == (default, 0)
+    # never below SHADOW_BOUND_FLOOR: a shadow at 0.28 gives the floor, not 0.23
+    b, n = FG.measured_shadow_bound(frame((slice(90, 110), slice(80, 130)), 0.28), fg, model)
+    assert b == FG.SHADOW_BOUND_FLOOR and n > 500, (b, n)
+    # a view whose bound is lower already keeps it
+    low = fg.with_options(replace(fg.options, shadow_min_brightness=0.3))
+    assert FG.measured_shadow_bound(frame((slice(90, 110), slice(80, 130))), low, model) == (0.3, 0)

@@ -249,6 +249,7 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
     opts = FitOptions(fit_body=fit_body_path is not None, edge_weight=edges,
                       colour_weight=FitOptions().colour_weight if colours else 0.0, restarts=restarts)
     res = fit_pose(cams, body, masks, init, opts, views=views)
+    res, masks, bounds = _refit_past_shadows(cams, body, res, masks, views, bgs, opts)
     status = "ok" if float(np.mean(res.iou_after)) >= MIN_GOOD_IOU else "poor_fit"
     if status != "ok":
         log.warning("poor fit: mean silhouette IoU %.2f < %.2f (check the overlays and the guess%s)",
@@ -260,8 +261,9 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
                     "(--fit-body BODY_OUT.yaml fits it; check the overlays)", float(np.mean(res.iou_after)),
                     MIN_BODY_MATCH_IOU)
     report = {"frame": frame, "status": status, "seconds": round(res.seconds, 3),
-              "views": {c.name: {"iou_before": round(float(b), 4), "iou_after": round(float(a), 4)}
-                        for c, b, a in zip(cams, res.iou_before, res.iou_after)},
+              "views": {c.name: {"iou_before": round(float(b), 4), "iou_after": round(float(a), 4),
+                                 "shadow_bound": round(float(s), 4)}
+                        for c, b, a, s in zip(cams, res.iou_before, res.iou_after, bounds)},
               "mean_iou_before": round(float(np.mean(res.iou_before)), 4),
               "mean_iou_after": round(float(np.mean(res.iou_after)), 4)}
     if res.body_factors:
@@ -287,6 +289,35 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
         click.echo(json.dumps(report), err=err)
     else:
         _print_table([c.name for c in cams], res.iou_before, res.iou_after, err=err)
+
+
+def _refit_past_shadows(cams, body, res, masks, views, bgs, opts):
+    """The fit again from its result where a view's cast shadow is darker than the masks' shadow bound
+    (:data:`mvtrack.foreground.SHADOW_BOUND_ADAPT`, measured at the fitted pose): those views' masks
+    with the measured bound. Returns (the fit, the masks, per view the bound its mask was decided with);
+    the report's 'before' stays the guess's."""
+    from dataclasses import replace
+
+    from ..fitinit import fit_pose
+    from ..foreground import SHADOW_BOUND_ADAPT, shadow_bounds
+    from ..silhouette import FIT_INIT_OPTIONS, foreground_mask
+
+    default = FIT_INIT_OPTIONS.shadow_min_brightness
+    if not SHADOW_BOUND_ADAPT:
+        return res, masks, [default] * len(masks)
+    bounds = shadow_bounds(views, bgs, res.labels_after, FIT_INIT_OPTIONS)
+    if all(b >= default for b, _ in bounds):
+        return res, masks, [default] * len(masks)
+    masks = list(masks)
+    for vi, (b, n) in enumerate(bounds):
+        if b < default:
+            log.info("%s: the subject's shadow is darker than the shadow bound (%d pixels away from the fitted "
+                     "subject): fitted again with the bound at %.2f of the background's brightness, not %.2f",
+                     cams[vi].name, n, b, default)
+            masks[vi] = foreground_mask(views[vi], bgs[vi], replace(FIT_INIT_OPTIONS, shadow_min_brightness=b))
+    again = fit_pose(cams, body, masks, res.pose, opts, views=views)   # (with --fit-body: from the given body)
+    return (replace(again, iou_before=res.iou_before, labels_before=res.labels_before,
+                    seconds=res.seconds + again.seconds), masks, [b for b, _ in bounds])
 
 
 def _spec_keys(path: str) -> set:
