@@ -62,13 +62,40 @@ CODECS = {
 #: Codecs that reproduce BGR uint8 frames bit-exactly.
 LOSSLESS_CODECS = ("ffv1", "hfyu", "mpng")
 #: FourCCs of lossless video as containers give them (case-insensitive): FFV1, HuffYUV, PNG per
-#: frame, uncompressed. Anything else is taken as lossy (:attr:`VideoSource.lossless`).
+#: frame, Ut Video, MagicYUV, uncompressed RGB or grey. Anything else is taken as lossy
+#: (:attr:`VideoSource.lossless`), and so is any of these whose decoded pixel format has a subsampled
+#: chroma (:data:`SUBSAMPLED_PIXEL_FORMATS`).
 LOSSLESS_FOURCCS = ("ffv1", "hfyu", "ffvh", "mpng", "png", "png ", "rgba", "bgra", "bgr", "rgb", "raw",
-                    "i420", "iyuv", "yv12", "y800", "dib")
-#: FourCCs of lossy video whose every frame is coded on its own (motion JPEG; image files):
-#: a static background's artefacts repeat from frame to frame. Any other lossy FourCC is taken as
-#: coded with inter-frame prediction (H.264, MPEG-4 part 2, ...; :attr:`VideoSource.intra_only`).
-INTRA_FOURCCS = ("mjpg", "mjpa", "mjpb", "jpeg", "avrn", "ljpg", "dmb1")
+                    "y800", "dib", "ulrg", "ulra", "uly0", "uly2", "uly4", "ulh0", "ulh2", "ulh4", "uqrg",
+                    "uqra", "uqy2", "magy", "m8rg", "m8ra", "m8y0", "m8y2", "m8y4", "m8g0")
+#: FourCCs of lossy video whose every frame is coded on its own (motion JPEG, ProRes, DNxHD, CineForm,
+#: JPEG 2000, uncompressed YUV with a subsampled chroma; image files): a static background's artefacts
+#: repeat from frame to frame. Any other lossy FourCC is taken as coded with inter-frame prediction
+#: (H.264, H.265, MPEG-4 part 2, VP9, AV1, ...; :attr:`VideoSource.intra_only`).
+INTRA_FOURCCS = ("mjpg", "mjpa", "mjpb", "jpeg", "avrn", "ljpg", "dmb1", "apch", "apcn", "apcs", "apco",
+                 "ap4h", "ap4x", "avdn", "avdh", "cfhd", "mjp2", "mj2c", "i420", "iyuv", "yv12", "nv12",
+                 "yuy2", "yuyv", "uyvy", "2vuy", "hdyc", "v210")
+#: Decoded pixel formats (OpenCV's ``CAP_PROP_CODEC_PIXEL_FORMAT``: FFmpeg's raw-video tags, lower
+#: case) whose chroma has less resolution than the image (4:2:0, 4:2:2, 4:1:1, 4:1:0, 4:4:0): a lossless
+#: codec's frames then differ from the recorded colours at every colour edge (a harness recording's
+#: RGB FFV1 transcoded to FFV1 of 4:2:0 frames: 2.8 grey levels mean absolute difference from the
+#: recorded frames; to motion JPEG at ffmpeg's ``-q:v 3``: 2.7), so the video is not lossless. The high-bit-depth tags (``Y3``/``Y4`` followed by 11 for 4:2:0 or 10 for
+#: 4:2:2, and the big-endian mirror) are recognised by :func:`chroma_subsampled` itself.
+SUBSAMPLED_PIXEL_FORMATS = ("i420", "iyuv", "yv12", "nv12", "nv21", "j420", "y42b", "y41b", "y41p", "yuy2",
+                            "yuyv", "uyvy", "yvyu", "y422", "hdyc", "2vuy", "yuv9", "yvu9", "440p")
+
+
+def chroma_subsampled(tag: int) -> bool:
+    """Whether OpenCV's ``CAP_PROP_CODEC_PIXEL_FORMAT`` value ``tag`` names a pixel format with a
+    subsampled chroma (:data:`SUBSAMPLED_PIXEL_FORMATS`); False when unknown (0 or negative)."""
+    if tag <= 0:
+        return False
+    b = int(tag).to_bytes(4, "little")
+    if b[:2] in (b"Y3", b"Y4") and b[2] in (10, 11):
+        return True
+    if b[2:] in (b"3Y", b"4Y") and b[1] in (10, 11):
+        return True
+    return b.decode("latin-1").lower() in SUBSAMPLED_PIXEL_FORMATS
 DEFAULT_CODEC = "ffv1"
 #: Relative fps difference between a video and its rig that is logged.
 FPS_WARN_REL = 1e-3
@@ -114,6 +141,9 @@ class _Input:
         code = int(cap.get(cv2.CAP_PROP_FOURCC)) if np.isfinite(cap.get(cv2.CAP_PROP_FOURCC)) else 0
         #: the codec's FourCC as the container gives it ('' when unknown)
         self.fourcc = "".join(chr((code >> (8 * k)) & 0xFF) for k in range(4)).strip("\0 ") if code > 0 else ""
+        pix = cap.get(cv2.CAP_PROP_CODEC_PIXEL_FORMAT)
+        #: the decoded frames' chroma has less resolution than the image (:func:`chroma_subsampled`)
+        self.subsampled = chroma_subsampled(int(pix)) if np.isfinite(pix) else False
         if self.n_frames == 0:
             self.release()
             raise VideoError(f"{path}: video is empty (no frames)")
@@ -177,6 +207,7 @@ class _ImageFolder:
         self.fps: float | None = None
         lossless = all(os.path.splitext(f)[1].lower() in LOSSLESS_IMAGE_EXTENSIONS for f in self.files)
         self.fourcc = "png" if lossless else "jpeg"
+        self.subsampled = False
         self._next = 0
 
     def _imread(self, k: int) -> np.ndarray:
@@ -308,8 +339,10 @@ class VideoSource:
 
     @property
     def lossless(self) -> bool:
-        """Whether every file's codec is lossless (:data:`LOSSLESS_FOURCCS`); an unknown one counts as lossy."""
-        return bool(self._inputs) and all(inp.fourcc.lower() in LOSSLESS_FOURCCS for inp in self._inputs)
+        """Whether every file's codec is lossless (:data:`LOSSLESS_FOURCCS`) and its frames' chroma is
+        not subsampled (:func:`chroma_subsampled`); an unknown codec counts as lossy."""
+        return bool(self._inputs) and all(inp.fourcc.lower() in LOSSLESS_FOURCCS and not inp.subsampled
+                                          for inp in self._inputs)
 
     @property
     def intra_only(self) -> bool:

@@ -91,6 +91,36 @@ def test_the_source_says_whether_its_codec_is_lossless(tmp_path, codec, lossless
         assert not src.intra_only
 
 
+@pytest.mark.parametrize("fourcc,lossless", [("HFYU", True), ("FFVH", False)])
+def test_a_lossless_codec_of_subsampled_chroma_is_lossy(tmp_path, fourcc, lossless):
+    """OpenCV's writer gives HuffYUV frames in BGR and FFmpeg's HuffYUV variant (FFVH) frames in 4:2:0
+    YUV: the first reproduces the frames bit for bit and is lossless, the second changes the colours at
+    every colour edge and is not (still coded frame by frame)."""
+    size = TILE
+    path = raw_video(tmp_path / "v.avi", size, 2, fourcc=fourcc)
+    rng = np.random.default_rng(1)
+    first = rng.integers(0, 256, (size[1], size[0], 3), dtype=np.uint8)
+    rig = make_rig(kind="separate")
+    with open_video(rig, [path] * 4) as src:
+        assert src.lossless is lossless and src.intra_only
+        views = next(iter(src))
+    assert np.array_equal(views[0], first) is lossless
+
+
+def test_chroma_subsampled_reads_opencvs_pixel_format_tags():
+    from mvtrack.video import chroma_subsampled
+
+    def tag(b: bytes) -> int:
+        return int.from_bytes(b, "little")
+
+    for b in (b"I420", b"YV12", b"NV12", b"Y42B", b"YUY2", b"UYVY", b"Y3\x0b\x0a", b"Y3\x0a\x0a",
+              b"Y4\x0b\x08", b"\x0a\x0b3Y"):
+        assert chroma_subsampled(tag(b)), b
+    for b in (b"444P", b"BGRA", b"BGR\x00", b"Y800", b"Y3\x00\x0a", b"Y4\x00\x0c"):
+        assert not chroma_subsampled(tag(b)), b
+    assert not chroma_subsampled(0) and not chroma_subsampled(-1)
+
+
 def test_quad_tile_order_and_camera_order(tmp_path):
     # Tiles listed out of camera order, one tile unused: views come back in
     # rig camera order, and the raw frame has each camera in its tile.
