@@ -795,6 +795,52 @@ def render_labels(body: Body, cameras: Sequence[Camera], pose: Pose) -> list[np.
     return [rend.render(T, i)[0] for i in range(len(cameras))]
 
 
+#: A view whose temporal-median background holds the subject (a subject that stays in place: the median
+#: has it where it stood) says 'background' on the parts that never moved: near the start pose (the model
+#: grown by :data:`HELD_NEAR_PX`, px at 240 rows) its foreground covers less than :data:`HELD_MAX_FOREGROUND`
+#: of the model's area. Measured on the first frames of 18 harness recordings (7 motions, 4 codecs), from
+#: the true pose and from two guesses of it 8 cm, 12 degrees and each joint 10 degrees off (foreground
+#: near the model over the model's area, 72 views each): with the clips 0.79-1.28; with the median 0.04-0.75
+#: where the subject stays (punch, kick, spin, two views of the pitch), 0.85-1.21 where it moves on
+#: (walk, cartwheel, the pitch's other two views). See :func:`fill_held_views`.
+HELD_MAX_FOREGROUND = 0.77
+HELD_NEAR_PX = 24
+
+
+def fill_held_views(labels: Sequence[np.ndarray], masks: Sequence[np.ndarray]) -> tuple[list, list]:
+    """The masks of a first frame against a temporal median, where the median holds the subject.
+
+    The silhouettes say nothing where the subject never left its place (there the median is the subject);
+    what is foreground there still is (the parts that moved on later). So a held view's mask becomes its
+    own foreground or the model's silhouette at the start pose: the fit keeps that pose where the images
+    cannot tell, and follows the foreground that is seen.
+
+    Args:
+        labels: per view (H, W) region images of the start pose (0 off the body).
+        masks: per view (H, W) bool foreground masks.
+
+    Returns:
+        ``(masks, held)``: the masks (held views filled, the others as given) and per view whether it is
+        held (:data:`HELD_MAX_FOREGROUND`).
+    """
+    import cv2
+
+    out, held = [], []
+    for lab, m in zip(labels, masks):
+        model = lab > 0
+        n = int(np.count_nonzero(model))
+        if n == 0:
+            out.append(m)
+            held.append(False)
+            continue
+        r = max(1, int(round(HELD_NEAR_PX * model.shape[0] / 240)))
+        near = cv2.dilate(model.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        h = np.count_nonzero(m & near.astype(bool)) < HELD_MAX_FOREGROUND * n
+        held.append(bool(h))
+        out.append(m | model if h else m)
+    return out, held
+
+
 def silhouette_iou(labels: Sequence[np.ndarray], masks: Sequence[np.ndarray]) -> np.ndarray:
     """(C,) IoU of each view's model silhouette (labels > 0) with its foreground mask."""
     return np.array([iou(lab > 0, m) for lab, m in zip(labels, masks)])

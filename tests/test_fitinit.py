@@ -728,3 +728,67 @@ def test_cli_fit_init_measures_a_hard_shadow(body, tmp_path):
 
     err = mean_joint_error(body, read_single_pose(out).T_array(body), T)
     assert err < MAX_MEAN_JOINT_ERROR, err
+
+
+def test_fill_held_views_fills_only_a_view_whose_median_holds_the_subject():
+    """A view whose mask has a fraction of the model's area near it is held: its mask becomes the mask
+    or the model; a view whose foreground is the subject's (here 6 px off the model) is kept as it is."""
+    from mvtrack.fitinit import HELD_MAX_FOREGROUND, fill_held_views
+
+    H, W = 240, 320
+    lab = np.zeros((H, W), np.uint8)
+    lab[60:200, 140:180] = 3                          # the model at the start pose: 5600 px
+    held = np.zeros((H, W), bool)
+    held[60:100, 140:180] = True                      # 1600 px of it foreground (a part that moved on)
+    held[100:120, 180:230] = True                     # ... and an arm beside it
+    shifted = np.zeros((H, W), bool)
+    shifted[66:206, 144:184] = True                   # the whole subject, a few pixels off
+    out, flags = fill_held_views([lab, lab, np.zeros_like(lab)], [held, shifted, held])
+    assert flags == [True, False, False]
+    assert np.array_equal(out[0], held | (lab > 0))
+    assert out[1] is shifted and out[2] is held
+    # the threshold: just under it is held, just over it is not
+    n = np.count_nonzero(lab)
+    for frac, expect in ((HELD_MAX_FOREGROUND - 0.02, True), (HELD_MAX_FOREGROUND + 0.02, False)):
+        m = np.zeros((H, W), bool)
+        m.reshape(-1)[np.flatnonzero(lab.reshape(-1))[: int(frac * n)]] = True
+        assert fill_held_views([lab], [m])[1] == [expect], frac
+
+
+def test_cli_fit_init_without_a_clip_keeps_the_guess_where_the_median_holds_the_subject(body, tmp_path,
+                                                                                     monkeypatch):
+    """A subject that stays in place and moves only its right arm: without --background the temporal
+    median holds the subject, and from the true pose as the guess the fit stays near it (every view
+    reported held); without filling the held views (HELD_MAX_FOREGROUND 0) the fit follows the median's
+    partial silhouettes away from the truth."""
+    from mvtrack import fitinit
+    from mvtrack.posefile import PoseFrame, read_single_pose, write_poses
+    from mvtrack.rig import Layout, Rig, write_rig
+    from mvtrack.video import VideoSink
+
+    cams = ring_cameras()
+    rig = Rig(fps=30.0, layout=Layout("quad", tuple(c.name for c in cams)), cameras=tuple(cams))
+    write_rig(rig, tmp_path / "rig.yaml")
+    truth = walking_pose(body, np.random.default_rng(13))
+    j = list(body.names).index("upper_arm_r")
+    with VideoSink(rig, str(tmp_path / "video.avi")) as sink:
+        for k in range(9):
+            R = truth.R_local.copy()
+            R[j] = R[j] @ exp_so3(np.array([np.radians(15.0 * k), 0.0, 0.0]))
+            sink.write(render_views(body, cams, Pose(R, truth.t_root), np.random.default_rng(100))[0])
+    T = forward_kinematics(body, truth)
+    write_poses([PoseFrame.from_T(0, 0.0, "ok", body, T)], tmp_path / "guess.jsonl")
+    args = ["fit-init", tmp_path / "rig.yaml", tmp_path / "video.avi", "--body", "configs/body_default.yaml",
+            "--guess", tmp_path / "guess.jsonl", "--json", "-o"]
+    r = run_cli(args + [tmp_path / "a.jsonl"])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.stdout)
+    assert all(v["held"] for v in rep["views"].values()), rep["views"]
+    err = mean_joint_error(body, read_single_pose(tmp_path / "a.jsonl").T_array(body), T)
+    assert err < MAX_MEAN_JOINT_ERROR, err
+    monkeypatch.setattr(fitinit, "HELD_MAX_FOREGROUND", 0.0)
+    r = run_cli(args + [tmp_path / "b.jsonl"])
+    assert r.exit_code == 0, r.output
+    assert not any(v["held"] for v in json.loads(r.stdout)["views"].values())
+    err_unfilled = mean_joint_error(body, read_single_pose(tmp_path / "b.jsonl").T_array(body), T)
+    assert err_unfilled > 3 * err and err_unfilled > MAX_MEAN_JOINT_ERROR, (err, err_unfilled)

@@ -182,7 +182,7 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
 
     from ..body import load_body, write_body
     from ..errors import OutputError
-    from ..fitinit import FitOptions, fit_pose
+    from ..fitinit import HELD_MAX_FOREGROUND, FitOptions, fill_held_views, fit_pose, render_labels
     from ..fitoverlay import overlay_image
     from ..fitsearch import locate_on_floor, search_heading
     from ..guess import (GuessSpec, check_spec_for_body, is_pose_file, load_guess, load_spec, parse_at,
@@ -246,10 +246,21 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
         else:
             init = pose_from_spec(body, spec)
 
+    held = [False] * len(masks)
+    init_labels = None
+    if not background:   # the temporal median: it holds a subject that stays in place
+        init_labels = render_labels(body, cams, init)
+        masks, held = fill_held_views(init_labels, masks)
+        for c, h in zip(cams, held):
+            if h:
+                log.warning("%s: the video's temporal median holds the subject at frame %d (the foreground near "
+                            "the %s covers less than %.0f%% of the model): the fit keeps that pose where the "
+                            "silhouettes cannot tell; a clip of the empty scene (--background) can", c.name, frame,
+                            "guess" if guess_path is not None else "start pose", 100 * HELD_MAX_FOREGROUND)
     opts = FitOptions(fit_body=fit_body_path is not None, edge_weight=edges,
                       colour_weight=FitOptions().colour_weight if colours else 0.0, restarts=restarts)
     res = fit_pose(cams, body, masks, init, opts, views=views)
-    res, masks, bounds = _refit_past_shadows(cams, body, res, masks, views, bgs, opts)
+    res, masks, bounds = _refit_past_shadows(cams, body, res, masks, views, bgs, opts, held, init_labels)
     status = "ok" if float(np.mean(res.iou_after)) >= MIN_GOOD_IOU else "poor_fit"
     if status != "ok":
         log.warning("poor fit: mean silhouette IoU %.2f < %.2f (check the overlays and the guess%s)",
@@ -262,8 +273,8 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
                     MIN_BODY_MATCH_IOU)
     report = {"frame": frame, "status": status, "seconds": round(res.seconds, 3),
               "views": {c.name: {"iou_before": round(float(b), 4), "iou_after": round(float(a), 4),
-                                 "shadow_bound": round(float(s), 4)}
-                        for c, b, a, s in zip(cams, res.iou_before, res.iou_after, bounds)},
+                                 "shadow_bound": round(float(s), 4), "held": h}
+                        for c, b, a, s, h in zip(cams, res.iou_before, res.iou_after, bounds, held)},
               "mean_iou_before": round(float(np.mean(res.iou_before)), 4),
               "mean_iou_after": round(float(np.mean(res.iou_after)), 4)}
     if res.body_factors:
@@ -291,11 +302,12 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
         _print_table([c.name for c in cams], res.iou_before, res.iou_after, err=err)
 
 
-def _refit_past_shadows(cams, body, res, masks, views, bgs, opts):
+def _refit_past_shadows(cams, body, res, masks, views, bgs, opts, held, init_labels):
     """The fit again from its result where a view's cast shadow is darker than the masks' shadow bound
     (:data:`mvtrack.foreground.SHADOW_BOUND_ADAPT`, measured at the fitted pose): those views' masks
-    with the measured bound. Returns (the fit, the masks, per view the bound its mask was decided with);
-    the report's 'before' stays the guess's."""
+    with the measured bound (a view that ``held`` filled with the start pose's ``init_labels`` filled again).
+    Returns (the fit, the masks, per view the bound its mask was decided with); the report's 'before'
+    stays the guess's."""
     from dataclasses import replace
 
     from ..fitinit import fit_pose
@@ -315,6 +327,8 @@ def _refit_past_shadows(cams, body, res, masks, views, bgs, opts):
                      "subject): fitted again with the bound at %.2f of the background's brightness, not %.2f",
                      cams[vi].name, n, b, default)
             masks[vi] = foreground_mask(views[vi], bgs[vi], replace(FIT_INIT_OPTIONS, shadow_min_brightness=b))
+            if held[vi]:   # as fill_held_views filled it
+                masks[vi] = masks[vi] | (init_labels[vi] > 0)
     again = fit_pose(cams, body, masks, res.pose, opts, views=views)   # (with --fit-body: from the given body)
     return (replace(again, iou_before=res.iou_before, labels_before=res.labels_before,
                     seconds=res.seconds + again.seconds), masks, [b for b, _ in bounds])
