@@ -24,6 +24,7 @@ MIN_GOOD_IOU = 0.7
 #: 1.90 m tall and 15 % thicker 0.80, one 1.60 m and 10 % thinner 0.75 (legs crossed); the same two
 #: with --fit-body 0.94 and 0.84.
 MIN_BODY_MATCH_IOU = 0.85
+#: (Not said where a view is held, fitinit.fill_held_views: the IoU there is against the filled masks.)
 
 
 def _is_image(path: str) -> bool:
@@ -251,12 +252,12 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
     if not background:   # the temporal median: it holds a subject that stays in place
         init_labels = render_labels(body, cams, init)
         masks, held = fill_held_views(init_labels, masks)
-        for c, h in zip(cams, held):
-            if h:
-                log.warning("%s: the video's temporal median holds the subject at frame %d (the foreground near "
-                            "the %s covers less than %.0f%% of the model): the fit keeps that pose where the "
-                            "silhouettes cannot tell; a clip of the empty scene (--background) can", c.name, frame,
-                            "guess" if guess_path is not None else "start pose", 100 * HELD_MAX_FOREGROUND)
+        if any(held):
+            log.warning("%s: the video's temporal median holds the subject at frame %d (the foreground near the "
+                        "%s covers less than %.0f%% of the model): the fit keeps that pose where the silhouettes "
+                        "cannot tell; a clip of the empty scene (--background) can",
+                        ", ".join(c.name for c, h in zip(cams, held) if h), frame,
+                        "guess" if guess_path is not None else "start pose", 100 * HELD_MAX_FOREGROUND)
     opts = FitOptions(fit_body=fit_body_path is not None, edge_weight=edges,
                       colour_weight=FitOptions().colour_weight if colours else 0.0, restarts=restarts)
     res = fit_pose(cams, body, masks, init, opts, views=views)
@@ -267,7 +268,7 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
                     float(np.mean(res.iou_after)), MIN_GOOD_IOU,
                     "" if background else "; without --background the silhouettes come from the video's "
                     "temporal median, which holds a subject that barely moves: give a clip of the empty scene")
-    elif fit_body_path is None and float(np.mean(res.iou_after)) < MIN_BODY_MATCH_IOU:
+    elif fit_body_path is None and not any(held) and float(np.mean(res.iou_after)) < MIN_BODY_MATCH_IOU:
         log.warning("mean silhouette IoU %.2f < %.2f: the body may not match the subject's size "
                     "(--fit-body BODY_OUT.yaml fits it; check the overlays)", float(np.mean(res.iou_after)),
                     MIN_BODY_MATCH_IOU)
