@@ -34,7 +34,6 @@ from dataclasses import replace
 import numpy as np
 
 from .anchors import CachedRenderer
-from .foreground import SHADOW_BOUND_ADAPT
 from .kinematics import Pose, pose_from_world
 from .resume import RECENT_RECORDS, as_written
 
@@ -464,12 +463,12 @@ class KeyFrames:
         und = [u(v) for v, u in zip(views0, tr.undistort)]
         und = [v if v.ndim == 3 else np.repeat(v[:, :, None], 3, axis=2) for v in und]
         renders = tr.renderer.render_all(np.asarray(T0, float))
-        if SHADOW_BOUND_ADAPT:
-            from .foreground import measured_shadow_bound
+        from . import foreground
 
+        if foreground.SHADOW_BOUND_ADAPT:
             for vi, (labels, _) in enumerate(renders):
                 fg = anchors.foreground[vi]
-                bound, n = measured_shadow_bound(und[vi], fg, labels > 0)
+                bound, n = foreground.measured_shadow_bound(und[vi], fg, labels > 0)
                 if bound < fg.options.shadow_min_brightness:
                     anchors.foreground[vi] = fg.with_options(replace(fg.options, shadow_min_brightness=bound))
                     log.info("track: %s: the subject's shadow is darker than the shadow bound (%d pixels away "
