@@ -87,8 +87,9 @@ SUBSAMPLED_PIXEL_FORMATS = ("i420", "iyuv", "yv12", "nv12", "nv21", "j420", "y42
 
 def chroma_subsampled(tag: int) -> bool:
     """Whether OpenCV's ``CAP_PROP_CODEC_PIXEL_FORMAT`` value ``tag`` names a pixel format with a
-    subsampled chroma (:data:`SUBSAMPLED_PIXEL_FORMATS`); False when unknown (0 or negative)."""
-    if tag <= 0:
+    subsampled chroma (:data:`SUBSAMPLED_PIXEL_FORMATS`); False when unknown (0, negative, or not four
+    bytes)."""
+    if tag <= 0 or tag >= 1 << 32:
         return False
     b = int(tag).to_bytes(4, "little")
     if b[:2] in (b"Y3", b"Y4") and b[2] in (10, 11):

@@ -118,7 +118,7 @@ def test_chroma_subsampled_reads_opencvs_pixel_format_tags():
         assert chroma_subsampled(tag(b)), b
     for b in (b"444P", b"BGRA", b"BGR\x00", b"Y800", b"Y3\x00\x0a", b"Y4\x00\x0c"):
         assert not chroma_subsampled(tag(b)), b
-    assert not chroma_subsampled(0) and not chroma_subsampled(-1)
+    assert not chroma_subsampled(0) and not chroma_subsampled(-1) and not chroma_subsampled(1 << 40)
 
 
 def test_quad_tile_order_and_camera_order(tmp_path):
