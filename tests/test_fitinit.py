@@ -784,6 +784,9 @@ def test_cli_fit_init_without_a_clip_keeps_the_guess_where_the_median_holds_the_
     assert r.exit_code == 0, r.output
     rep = json.loads(r.stdout)
     assert all(v["held"] for v in rep["views"].values()), rep["views"]
+    warned = [ln for ln in r.stderr.splitlines() if "temporal median holds the subject" in ln]
+    assert len(warned) == 1 and warned[0].startswith("mvtrack: cam1, cam2, cam3, cam4: ") \
+        and "so can a guess" not in warned[0], warned
     err = mean_joint_error(body, read_single_pose(tmp_path / "a.jsonl").T_array(body), T)
     assert err < MAX_MEAN_JOINT_ERROR, err
     monkeypatch.setattr(fitinit, "HELD_MAX_FOREGROUND", 0.0)
@@ -792,3 +795,8 @@ def test_cli_fit_init_without_a_clip_keeps_the_guess_where_the_median_holds_the_
     assert not any(v["held"] for v in json.loads(r.stdout)["views"].values())
     err_unfilled = mean_joint_error(body, read_single_pose(tmp_path / "b.jsonl").T_array(body), T)
     assert err_unfilled > 3 * err and err_unfilled > MAX_MEAN_JOINT_ERROR, (err, err_unfilled)
+    # without a guess the start pose comes from the held silhouettes themselves: the warning asks for one
+    monkeypatch.undo()
+    r = run_cli(args[:5] + ["-o", tmp_path / "c.jsonl"])
+    assert r.exit_code == 0, r.output
+    assert "so can a guess (--guess POSE.jsonl, or --at and --heading)" in r.stderr, r.stderr

@@ -255,9 +255,12 @@ def fit_init_cmd(rig_path, videos, body_path, guess_path, at, heading, preset, f
         if any(held):
             log.warning("%s: the video's temporal median holds the subject at frame %d (the foreground near the "
                         "%s covers less than %.0f%% of the model): the fit keeps that pose where the silhouettes "
-                        "cannot tell; a clip of the empty scene (--background) can",
+                        "cannot tell; a clip of the empty scene (--background) can%s",
                         ", ".join(c.name for c, h in zip(cams, held) if h), frame,
-                        "guess" if guess_path is not None else "start pose", 100 * HELD_MAX_FOREGROUND)
+                        "guess" if guess_path is not None else "start pose", 100 * HELD_MAX_FOREGROUND,
+                        "" if guess_path is not None or (at_xy is not None and heading is not None) else
+                        ", and so can a guess (--guess POSE.jsonl, or --at and --heading): the start pose was "
+                        "found from these silhouettes")
     opts = FitOptions(fit_body=fit_body_path is not None, edge_weight=edges,
                       colour_weight=FitOptions().colour_weight if colours else 0.0, restarts=restarts)
     res = fit_pose(cams, body, masks, init, opts, views=views)
