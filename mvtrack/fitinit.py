@@ -80,7 +80,7 @@ from .fitresiduals import (_cauchy, _cost, _evaluate, _group_weights, _Kinematic
 from .jointprior import JOINT_PRIOR, _local_rotvecs, _rotvecs, joint_limits, joint_prior, joint_prior_cost
 from .kinematics import Pose, apply_increment, forward_kinematics
 from .rotations import exp_so3, rot_y, rot_z
-from .silhouette import iou
+from .silhouette import disc, iou
 
 log = logging.getLogger(__name__)
 
@@ -833,8 +833,7 @@ def fill_held_views(labels: Sequence[np.ndarray], masks: Sequence[np.ndarray]) -
             out.append(m)
             held.append(False)
             continue
-        r = max(1, int(round(HELD_NEAR_PX * model.shape[0] / 240)))
-        near = cv2.dilate(model.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        near = cv2.dilate(model.astype(np.uint8), disc(HELD_NEAR_PX * model.shape[0] / 240))
         h = np.count_nonzero(m & near.astype(bool)) < HELD_MAX_FOREGROUND * n
         held.append(bool(h))
         out.append(m | model if h else m)

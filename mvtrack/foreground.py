@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from numba import njit
 
-from .silhouette import Background, SilhouetteOptions
+from .silhouette import Background, SilhouetteOptions, disc
 
 # ---- tuning constants ---------------------------------------------------------
 #: Frames sampled for a temporal-median background (:func:`backgrounds_from_video`).
@@ -349,7 +349,7 @@ def measured_shadow_bound(first: np.ndarray, fg, model: np.ndarray) -> tuple[flo
     view = np.ascontiguousarray(np.clip(np.rint(first), 0, 255).astype(np.uint8)) \
         if first.dtype != np.uint8 else np.ascontiguousarray(first)
     low = fg.with_options(replace(fg.options, shadow_min_brightness=SHADOW_BOUND_FLOOR))
-    away = ~cv2.dilate(model.astype(np.uint8), _disc(SHADOW_BOUND_MODEL_PX * model.shape[0] / 240)).astype(bool)
+    away = ~cv2.dilate(model.astype(np.uint8), disc(SHADOW_BOUND_MODEL_PX * model.shape[0] / 240)).astype(bool)
     shadow = (fg.raw(view) > 0) & (low.raw(view) == 0) & away
     n = int(np.count_nonzero(shadow))
     if n < SHADOW_BOUND_MIN_FRAC * n_model:
@@ -366,7 +366,3 @@ def shadow_bounds(views: Sequence[np.ndarray], backgrounds: Sequence[Background]
     return [measured_shadow_bound(v, ForegroundModel(b, options), lab > 0)
             for v, b, lab in zip(views, backgrounds, labels)]
 
-
-def _disc(radius: float) -> np.ndarray:
-    r = max(1, int(round(radius)))
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))

@@ -156,18 +156,17 @@ class HoleFiller:
         import cv2
 
         from .foreground import ForegroundModel
-        from .keyframes import _disc
-        from .silhouette import Background
+        from .silhouette import Background, disc
 
         filled_now = 0
         new = []
         if trusted and (self._last is None or index - self._last >= FILL_EVERY):
             self._last = index
-            disc = _disc(FILL_MARGIN_PX * scale)
+            margin = disc(FILL_MARGIN_PX * scale)
             for vi, idx in enumerate(self.index):
                 if idx is None or vi in self._dropped or colours[vi] is None or self._filled[vi].all():
                     continue
-                grown = cv2.dilate((renders[vi][0] > 0).astype(np.uint8), disc)
+                grown = cv2.dilate((renders[vi][0] > 0).astype(np.uint8), margin)
                 c = colours[vi]
                 free = (grown.reshape(-1)[idx] == 0) & ~self._filled[vi]
                 same = np.abs(c - self._colour[vi]).max(axis=1) <= self.tolerance[vi]

@@ -36,6 +36,7 @@ import numpy as np
 from .anchors import CachedRenderer
 from .kinematics import Pose, pose_from_world
 from .resume import RECENT_RECORDS, as_written
+from .silhouette import disc
 
 log = logging.getLogger(__name__)
 
@@ -913,7 +914,7 @@ def first_frame_hole(model: np.ndarray) -> np.ndarray:
     grown by :data:`FIRST_FRAME_HOLE_PX` (px at 240 rows)."""
     import cv2
 
-    return cv2.dilate(model.astype(np.uint8), _disc(FIRST_FRAME_HOLE_PX * model.shape[0] / 240)).astype(bool)
+    return cv2.dilate(model.astype(np.uint8), disc(FIRST_FRAME_HOLE_PX * model.shape[0] / 240)).astype(bool)
 
 
 def lit_first_frame(first: np.ndarray, fg, hole: np.ndarray) -> tuple[np.ndarray, int]:
@@ -953,13 +954,6 @@ def lit_first_frame(first: np.ndarray, fg, hole: np.ndarray) -> tuple[np.ndarray
     return out, n
 
 
-def _disc(radius: float) -> np.ndarray:
-    r = max(1, int(round(radius)))
-    import cv2
-
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-
-
 def _first_frame_min_difference(options) -> float:
     """The smallest colour difference that counts against a first-frame background (and within which two
     observations of one background colour agree): :data:`FIRST_FRAME_LOSSY_MIN_DIFF` on lossy colour
@@ -973,10 +967,10 @@ def _partial_hole(model: np.ndarray, mask: np.ndarray, n_model: int, scale: floa
     """(H, W) bool hole of a view that keeps its background model (see :data:`HOLE_OPEN_PX`), or None."""
     import cv2
 
-    missed = cv2.morphologyEx((model & ~mask).astype(np.uint8), cv2.MORPH_OPEN, _disc(HOLE_OPEN_PX * scale))
+    missed = cv2.morphologyEx((model & ~mask).astype(np.uint8), cv2.MORPH_OPEN, disc(HOLE_OPEN_PX * scale))
     if np.count_nonzero(missed) < HOLE_MIN_FRAC * n_model:
         return None
-    return cv2.dilate(missed, _disc(HOLE_GROW_PX * scale)).astype(bool) & ~(mask & ~model)
+    return cv2.dilate(missed, disc(HOLE_GROW_PX * scale)).astype(bool) & ~(mask & ~model)
 
 
 def _r4(x) -> float:

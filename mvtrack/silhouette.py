@@ -360,6 +360,12 @@ def suppress_halo(score: np.ndarray, options: SilhouetteOptions = SilhouetteOpti
     return fg
 
 
+def disc(radius: float) -> np.ndarray:
+    """(2r+1, 2r+1) uint8 elliptic structuring element of radius ``r = max(1, round(radius))`` px."""
+    r = max(1, int(round(radius)))
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
 def _kernel(px: int, height: int) -> np.ndarray | None:
     k = int(round(px * height / REFERENCE_HEIGHT))
     if k < 2:

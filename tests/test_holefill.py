@@ -19,7 +19,7 @@ from test_resume import N_FRAMES, cap, lines_of, track_args  # noqa: F401  (cap:
 
 from mvtrack import holefill
 from mvtrack.holefill import FILL_EVERY, FILL_LAG, FILL_OBSERVATIONS, HoleFiller
-from mvtrack.keyframes import _disc
+from mvtrack.silhouette import disc
 from mvtrack.kinematics import forward_kinematics
 
 
@@ -53,7 +53,7 @@ def test_the_place_the_arm_left_takes_the_rooms_colour_after_the_lag(body, rng):
         hole0 = kf_hole = holes_before[vi]
         assert kf_hole is not None
         filled = hole0 & ~(holes_after[vi] if holes_after[vi] is not None else np.zeros_like(hole0))
-        grown = cv2.dilate((lab1 > 0).astype(np.uint8), _disc(holefill.FILL_MARGIN_PX)) > 0
+        grown = cv2.dilate((lab1 > 0).astype(np.uint8), disc(holefill.FILL_MARGIN_PX)) > 0
         # only pixels the moved model left (by the margin) are filled, each with the room's colour
         assert not np.any(filled & grown)
         np.testing.assert_array_equal(after[vi].mean[filled], room[vi][filled].astype(np.float32))
