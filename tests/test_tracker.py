@@ -374,12 +374,19 @@ def test_simulated_arm_lift_single_view_vs_two_views(simulated):
     The simulator's ring puts cam2 on the subject's left, where the torso hides the
     lifting right arm (it gives no equation); cam4 is the right-side view of the paper.
     The hand's error (distal markers) is what the depth ambiguity of camera 1 spoils.
+
+    The optional edge term (``--edges``) sees the arm's outline over the torso, inside the
+    silhouette, in camera 1 too (measured: distal markers 118.8 mm from camera 1 alone without it,
+    2.8 mm with it; two views 0.7 and 1.4 mm; docs/robustness.md, Session 23).
     """
     folder = simulated("arm_lift")
     one = _cli_track_eval(folder, "one.jsonl", "--cameras", "cam1")
     two = _cli_track_eval(folder, "two.jsonl", "--cameras", "cam1,cam4")
     assert two["lost_frames"] == 0 and two["marker_mean_mm"] < 5
     assert one["marker_mean_mm"] >= 3 * two["marker_mean_mm"], (one, two)
+    one_edges = _cli_track_eval(folder, "one_edges.jsonl", "--cameras", "cam1", "--edges")
+    assert one_edges["lost_frames"] == 0 and one_edges["marker_mean_mm"] < 0.2 * one["marker_mean_mm"], \
+        (one, one_edges)
 
 
 #: The simulated pitches the paper's experiment 3.3 is judged on. A whip at 30 frames/s decides a run

@@ -2,11 +2,13 @@
 
 A short simulated recording (:mod:`mvtrack.harness`: a kick at 60 frames/s,
 4 views of 320x240, textured subject in a textured room, a background clip)
-tracked in this process with the new terms off, each alone, and the defaults.
+tracked in this process with the new terms off, each alone, and the defaults
+with the clip and without it (the video's temporal median; there also with the
+edge term, off by default).
 Tables:
 
 * per frame (ms): the flow equations (build), the solve, each term's share
-  (silhouette rows, template rows, key-frame re-fits) and frames/s, with the
+  (silhouette rows, template rows, edge rows, key-frame re-fits) and frames/s, with the
   mean joint error against the truth for context;
 * per view (ms): the foreground mask and the distance-field pyramid of one
   frame (done in the reader thread, beside the solve), and the key-frame
@@ -35,9 +37,11 @@ def _configs():
 
     d = TrackOptions()
     off = replace(d, silhouette=False, template=False, refit=False)
-    return [("terms off", off), ("+silhouette", replace(off, silhouette=True)),
-            ("+template", replace(off, template=True)), ("+refit", replace(off, refit=True)),
-            ("defaults", d)]
+    return [("terms off", off, "clip"), ("+silhouette", replace(off, silhouette=True), "clip"),
+            ("+template", replace(off, template=True), "clip"), ("+refit", replace(off, refit=True), "clip"),
+            ("+edges", replace(off, edges=True), "clip"), ("defaults", d, "clip"),
+            ("defaults, no clip (median bg)", d, "median"),
+            ("defaults + edges, no clip", replace(d, edges=True), "median")]
 
 
 def _best(fn, n=VIEW_REPEATS) -> float:
@@ -60,9 +64,9 @@ def run(report) -> None:
     sc = H.Scenario("kick60-short", MOTION, FPS, FRAMES, seed=4, blur=1)
     rec = H.load_recording(H.ensure_recording(sc, root))
     rows = []
-    keys = ["build", "solve", "silhouette", "template", "refit", "render"]
-    for name, opt in _configs():
-        r = H.run(rec, opt, name)
+    keys = ["build", "solve", "silhouette", "template", "edges", "refit", "render"]
+    for name, opt, background in _configs():
+        r = H.run(rec, opt, name, background=background)
         t = r.mean_timings
         rows.append([name] + [t.get(k, 0.0) for k in keys] + [r.fps, float(np.mean(r.joint_mean_mm))])
     report(f"terms: ms per frame, {MOTION} at {FPS:g} frames/s, 4 views 320x240, {FRAMES} frames "
