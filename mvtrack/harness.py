@@ -317,6 +317,9 @@ class Run:
     mean_timings: dict
     swing_deg: np.ndarray | None = None   # (F, P) per frame and part (mvtrack.evaluate.swing_twist_deg)
     twist_deg: np.ndarray | None = None   # (F, P)
+    # per frame: the mean error of the body's distal markers (mvtrack.evaluate; NaN without any), which
+    # the joint centres miss when a forearm points the wrong way from a right elbow
+    marker_mean_mm: np.ndarray | None = None
 
     def summary(self, last: int | None = None) -> dict:
         jm = self.joint_mean_mm
@@ -330,6 +333,8 @@ class Run:
                "not_ok": int(sum(s != "ok" for s in self.status)), "fps": round(self.fps, 1)}
         if last:
             out[f"mean_last{last}_mm"] = float(np.mean(jm[-last:]))
+        if self.marker_mean_mm is not None and np.isfinite(self.marker_mean_mm).any():
+            out["marker_mean_mm"] = float(np.nanmean(self.marker_mean_mm))
         if self.twist_deg is not None and len(self.twist_deg):   # mean over the frames and the parts
             out["swing_mean_deg"] = float(np.mean(self.swing_deg))
             out["twist_mean_deg"] = float(np.mean(self.twist_deg))
@@ -352,7 +357,7 @@ def run(rec: Recording, options, name: str = "", background: str = "clip", frame
     return Run(name, np.array([f.frame for f in ev.frames]), np.array([f.joint_mean_mm for f in ev.frames]),
                np.array([f.joint_max_mm for f in ev.frames]), [f.status for f in ev.frames], summ.seconds,
                summ.fps, summ.mean_timings, np.array([f.swing_deg for f in ev.frames]),
-               np.array([f.twist_deg for f in ev.frames]))
+               np.array([f.twist_deg for f in ev.frames]), np.array([f.marker_mean_mm for f in ev.frames], float))
 
 
 # ---------------------------------------------------------------------------

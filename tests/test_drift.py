@@ -63,6 +63,15 @@ def test_absolute_terms_remove_an_initial_error_the_increments_keep(rec):
     summ = anchored.summary()
     assert summ["twist_mean_deg"] == pytest.approx(anchored.twist_deg.mean())
     assert "twist_mean_deg" in H.format_table([("rec", "defaults", summ)]).splitlines()[0]
+    # the distal markers' error per frame, the first frame's as mvtrack evaluate gives it for the given start
+    from mvtrack.evaluate import evaluate
+    from mvtrack.posefile import PoseFrame
+
+    first = evaluate(rec.body, [PoseFrame.from_T(int(anchored.frames[0]), 0.0, "ok", rec.body, rec.init_T)],
+                     rec.truth[:1]).frames[0]
+    assert anchored.marker_mean_mm.shape == (len(rec.frames),)
+    assert anchored.marker_mean_mm[0] == pytest.approx(first.marker_mean_mm) and first.marker_mean_mm > 20
+    assert summ["marker_mean_mm"] == pytest.approx(anchored.marker_mean_mm.mean())
 
 
 def test_refit_recovers_a_lost_track(rec):
