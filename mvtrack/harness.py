@@ -449,7 +449,8 @@ def format_table(rows: list[tuple[str, str, dict]]) -> str:
     keys = ["frames", "mean_mm", "worst_frame_mm", "max_joint_mm", "frames_to_loss", "frames_over_100mm",
             "not_ok", "fps"]
     extra = sorted({k for _, _, s in rows for k in s if k.startswith("mean_last")})
-    keys += extra + [k for k in ("swing_mean_deg", "twist_mean_deg") if any(k in s for _, _, s in rows)]
+    keys += extra + [k for k in ("marker_mean_mm", "swing_mean_deg", "twist_mean_deg")
+                     if any(k in s for _, _, s in rows)]
     head = "| recording | configuration | " + " | ".join(keys) + " |"
     lines = [head, "|" + "---|" * (len(keys) + 2)]
     for rec, cfg, s in rows:

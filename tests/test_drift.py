@@ -72,6 +72,7 @@ def test_absolute_terms_remove_an_initial_error_the_increments_keep(rec):
     assert anchored.marker_mean_mm.shape == (len(rec.frames),)
     assert anchored.marker_mean_mm[0] == pytest.approx(first.marker_mean_mm) and first.marker_mean_mm > 20
     assert summ["marker_mean_mm"] == pytest.approx(anchored.marker_mean_mm.mean())
+    assert "marker_mean_mm" in H.format_table([("rec", "defaults", summ)]).splitlines()[0]
 
 
 def test_refit_recovers_a_lost_track(rec):
