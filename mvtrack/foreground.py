@@ -146,11 +146,14 @@ class ForegroundModel:
         self.bb = (np.einsum("hwc,hwc->hw", B, B) + 1.0).astype(np.float32)
         self.bnorm = np.linalg.norm(B, axis=2).astype(np.float32)
         self.sigma = None if background.sigma is None else np.maximum(background.sigma, 1.0).astype(np.float32)
-        if self.sigma is not None:
-            self.thr = np.maximum(options.threshold * self.sigma, options.min_difference).astype(np.float32)
-        else:
-            self.thr = None
+        self.thr = self._thresholds(options)
         self.shape = B.shape[:2]
+
+    def _thresholds(self, options: SilhouetteOptions) -> np.ndarray | None:
+        """(H, W) float32 per-pixel difference thresholds of ``options`` (None without a noise model)."""
+        if self.sigma is None:
+            return None
+        return np.maximum(options.threshold * self.sigma, options.min_difference).astype(np.float32)
 
     def with_options(self, options: SilhouetteOptions) -> "ForegroundModel":
         """The same background model deciding with other ``options`` (its arrays shared, the threshold
@@ -158,8 +161,7 @@ class ForegroundModel:
         out = object.__new__(ForegroundModel)
         out.__dict__.update(self.__dict__)
         out.options = options
-        if self.sigma is not None:
-            out.thr = np.maximum(options.threshold * self.sigma, options.min_difference).astype(np.float32)
+        out.thr = self._thresholds(options)
         return out
 
     def raw(self, view: np.ndarray) -> np.ndarray:

@@ -97,6 +97,8 @@ def chroma_subsampled(tag: int) -> bool:
     if b[2:] in (b"3Y", b"4Y") and b[1] in (10, 11):
         return True
     return b.decode("latin-1").lower() in SUBSAMPLED_PIXEL_FORMATS
+
+
 DEFAULT_CODEC = "ffv1"
 #: Relative fps difference between a video and its rig that is logged.
 FPS_WARN_REL = 1e-3
